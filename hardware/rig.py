@@ -1,0 +1,185 @@
+"""The rig file: one human-editable YAML file that calibration writes and tracking reads.
+
+Layout (SI units; transforms are 4x4 nested lists, ``T_a_b`` maps b into a)::
+
+    name: virtual-rig
+    provenance: calibrated | simulator-truth | ...   # free text, shown in reports
+    bus: {port: null, baudrate: 1000000, protocol: 2.0}
+    cameras:
+      cam0: {K: 3x3, dist: [..], image_size: [w, h]}
+    gimbals:
+      gimbal0:
+        camera: cam0
+        T_world_gimbal: 4x4
+        M_gimbal_cam: 4x4          # camera pose at θ_pan = θ_tilt = 0
+        pan:  {servo_id, omega, q_m, zero_ticks, sign, gear_ratio, limits_rad}
+        tilt: {...}
+    T_world_crane: 4x4 or null
+    boards: {NAME: {...}}          # board definitions, see vision.boards
+
+Validation names the bad field, e.g. ``rig.yaml: gimbals.gimbal0.pan.omega: expected 3 numbers``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from vision.camera import CameraModel
+from vision.errors import InputError
+from vision.gimbal import AxisModel, GimbalModel
+from vision.transforms import check_T
+
+
+def _array(d: dict, key: str, shape: tuple, where: str) -> np.ndarray:
+    if key not in d:
+        raise InputError(f"{where}.{key}: missing")
+    try:
+        a = np.asarray(d[key], dtype=float)
+    except (TypeError, ValueError):
+        raise InputError(f"{where}.{key}: expected numbers, got {d[key]!r}") from None
+    if a.shape != shape:
+        raise InputError(f"{where}.{key}: expected shape {shape}, got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise InputError(f"{where}.{key}: contains NaN or infinity")
+    return a
+
+
+def _transform(d: dict, key: str, where: str) -> np.ndarray:
+    T = _array(d, key, (4, 4), where)
+    try:
+        return check_T(T, f"{where}.{key}")
+    except ValueError as exc:
+        raise InputError(str(exc)) from None
+
+
+def _axis(d: Any, where: str) -> AxisModel:
+    if not isinstance(d, dict):
+        raise InputError(f"{where}: expected a mapping")
+    try:
+        sid = int(d["servo_id"])
+    except KeyError:
+        raise InputError(f"{where}.servo_id: missing") from None
+    except (TypeError, ValueError):
+        raise InputError(f"{where}.servo_id: expected an integer, got {d['servo_id']!r}") from None
+    if not 0 <= sid <= 252:
+        raise InputError(f"{where}.servo_id: DYNAMIXEL ids are 0..252, got {sid}")
+    omega = _array(d, "omega", (3,), where)
+    if np.linalg.norm(omega) < 1e-9:
+        raise InputError(f"{where}.omega: must be a non-zero direction")
+    try:
+        return AxisModel(
+            servo_id=sid,
+            omega=omega,
+            q_m=_array(d, "q_m", (3,), where),
+            zero_ticks=float(d.get("zero_ticks", 0.0)),
+            sign=int(d.get("sign", 1)),
+            gear_ratio=float(d.get("gear_ratio", 1.0)),
+            limits_rad=tuple(d.get("limits_rad", (-np.pi, np.pi))),
+        )
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"{where}: {exc}") from None
+
+
+@dataclass
+class Rig:
+    """Everything the pipeline knows about a rig (never the simulator's truth)."""
+
+    name: str
+    cameras: dict[str, CameraModel]
+    gimbals: dict[str, GimbalModel]
+    provenance: str = ""
+    bus: dict = field(default_factory=lambda: {"port": None, "baudrate": 1_000_000, "protocol": 2.0})
+    T_world_crane: np.ndarray | None = None
+    boards: dict[str, dict] = field(default_factory=dict)
+
+    def camera_of(self, gimbal: str) -> CameraModel:
+        return self.cameras[self.gimbals[gimbal].camera]
+
+    # ------------------------------------------------------------------ serialisation
+    def to_dict(self) -> dict:
+        return {
+            "name": self.name,
+            "provenance": self.provenance,
+            "bus": dict(self.bus),
+            "cameras": {k: c.to_dict() for k, c in self.cameras.items()},
+            "gimbals": {
+                k: {
+                    "camera": g.camera,
+                    "T_world_gimbal": g.T_world_gimbal.tolist(),
+                    "M_gimbal_cam": g.M_gimbal_cam.tolist(),
+                    "pan": g.pan.to_dict(),
+                    "tilt": g.tilt.to_dict(),
+                }
+                for k, g in self.gimbals.items()
+            },
+            "T_world_crane": None if self.T_world_crane is None else np.asarray(self.T_world_crane).tolist(),
+            "boards": self.boards,
+        }
+
+    @classmethod
+    def from_dict(cls, d: Any, where: str = "rig") -> Rig:
+        if not isinstance(d, dict):
+            raise InputError(f"{where}: expected a YAML mapping at the top level")
+        for key in ("cameras", "gimbals"):
+            if not isinstance(d.get(key), dict) or not d[key]:
+                raise InputError(f"{where}: field '{key}' is missing or empty")
+        cameras = {str(k): CameraModel.from_dict(v, f"{where}: cameras.{k}") for k, v in d["cameras"].items()}
+        gimbals = {}
+        for k, g in d["gimbals"].items():
+            w = f"{where}: gimbals.{k}"
+            if not isinstance(g, dict):
+                raise InputError(f"{w}: expected a mapping")
+            cam = g.get("camera")
+            if cam not in cameras:
+                raise InputError(f"{w}.camera: '{cam}' is not one of the cameras {sorted(cameras)}")
+            gimbals[str(k)] = GimbalModel(
+                camera=str(cam),
+                pan=_axis(g.get("pan"), f"{w}.pan"),
+                tilt=_axis(g.get("tilt"), f"{w}.tilt"),
+                M_gimbal_cam=_transform(g, "M_gimbal_cam", w),
+                T_world_gimbal=_transform(g, "T_world_gimbal", w),
+            )
+        ids = [a.servo_id for g in gimbals.values() for a in (g.pan, g.tilt)]
+        if len(set(ids)) != len(ids):
+            raise InputError(f"{where}: gimbals: servo ids must be unique across the rig, got {ids}")
+        T_crane = d.get("T_world_crane")
+        if T_crane is not None:
+            T_crane = _transform(d, "T_world_crane", where)
+        boards = d.get("boards") or {}
+        if not isinstance(boards, dict):
+            raise InputError(f"{where}: boards: expected a mapping of board name to definition")
+        bus = {"port": None, "baudrate": 1_000_000, "protocol": 2.0, **(d.get("bus") or {})}
+        return cls(
+            name=str(d.get("name", "rig")),
+            provenance=str(d.get("provenance", "")),
+            cameras=cameras,
+            gimbals=gimbals,
+            bus=bus,
+            T_world_crane=T_crane,
+            boards=boards,
+        )
+
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        text = yaml.safe_dump(self.to_dict(), sort_keys=False, default_flow_style=None, width=120)
+        tmp = path.with_suffix(path.suffix + ".tmp")
+        tmp.write_text(f"# stereotrack rig file ({self.provenance or 'unspecified provenance'})\n" + text)
+        tmp.replace(path)
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> Rig:
+        path = Path(path)
+        if not path.is_file():
+            raise InputError(f"rig file not found: {path}")
+        try:
+            data = yaml.safe_load(path.read_text())
+        except yaml.YAMLError as exc:
+            raise InputError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
+        return cls.from_dict(data, str(path))

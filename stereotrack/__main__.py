@@ -1,0 +1,5 @@
+import sys
+
+from stereotrack.cli import main
+
+sys.exit(main())

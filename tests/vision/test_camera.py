@@ -1,0 +1,44 @@
+import cv2
+import numpy as np
+import pytest
+
+from vision.camera import CameraModel
+
+K = np.array([[2727.0, 0.4, 812.3], [0, 2727.5, 617.8], [0, 0, 1]])
+DISTS = [
+    [-0.12, 0.08, 4e-4, -3e-4, 0.01],
+    [-0.1, 0.05, 1e-3, -1e-3, 0.01, 0.02, 0.01, 0.003],
+    [-0.1, 0.05, 1e-3, -1e-3, 0.01, 0.02, 0.01, 0.003, 1e-3, -1e-3, 2e-3, 1e-4],
+]
+
+
+@pytest.mark.parametrize("dist", DISTS)
+def test_project_agrees_with_opencv(dist):
+    cam = CameraModel(K, dist, (1626, 1236))
+    p = np.random.default_rng(1).uniform([-1, -0.8, 3], [1, 0.8, 6], (500, 3))
+    ref, _ = cv2.projectPoints(p, np.zeros(3), np.zeros(3), K, np.array(dist))
+    assert np.abs(cam.project(p) - ref.reshape(-1, 2)).max() < 1e-9
+
+
+@pytest.mark.parametrize("dist", DISTS)
+def test_unproject_inverts_project_to_the_corners(dist):
+    cam = CameraModel(K, dist, (1626, 1236))
+    w, h = cam.image_size
+    uv = np.array([[0, 0], [w - 1, 0], [0, h - 1], [w - 1, h - 1], [812, 617], [100, 900]], float)
+    rays = cam.unproject(uv)
+    assert np.allclose(np.linalg.norm(rays, axis=1), 1)
+    assert np.abs(cam.project(rays) - uv).max() < 1e-8
+
+
+def test_points_behind_camera_are_nan():
+    cam = CameraModel(K, DISTS[0], (1626, 1236))
+    assert np.isnan(cam.project(np.array([[0.0, 0.0, -1.0]]))).all()
+
+
+def test_yaml_round_trip_and_bad_field():
+    cam = CameraModel(K, DISTS[1], (1626, 1236))
+    back = CameraModel.from_yaml(cam.to_yaml())
+    assert np.array_equal(back.K, cam.K) and np.array_equal(back.dist, cam.dist)
+    assert back.image_size == cam.image_size
+    with pytest.raises(ValueError, match=r"cam0.K: expected a 3x3"):
+        CameraModel.from_dict({"K": [1, 2], "dist": [0] * 5, "image_size": [10, 10]}, "cam0")

@@ -1,0 +1,98 @@
+"""Two-axis gimbal kinematics: encoder ticks -> joint angles -> camera pose (pure computation).
+
+``T_gimbal_cam(θ_pan, θ_tilt) = exp([S_pan] θ_pan) · exp([S_tilt] θ_tilt) · M`` with both screw
+axes given by a unit direction ω and a point q in the gimbal base frame at home (DESIGN.md).
+Encoder to angle: ``θ = sign · (ticks − zero) · 2π / (4096 · gear_ratio)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from vision.transforms import gimbal_pose, screw_axis
+
+TICKS_PER_MOTOR_TURN = 4096
+
+
+@dataclass
+class AxisModel:
+    """One revolute gimbal axis driven by one servo behind a reduction gear."""
+
+    servo_id: int
+    omega: np.ndarray  # (3,) unit direction, gimbal base frame
+    q_m: np.ndarray  # (3,) a point on the axis, gimbal base frame [m]
+    zero_ticks: float = 0.0
+    sign: int = 1
+    gear_ratio: float = 3.0
+    limits_rad: tuple[float, float] = (-np.pi, np.pi)
+
+    def __post_init__(self) -> None:
+        self.omega = np.asarray(self.omega, dtype=float).reshape(3)
+        n = np.linalg.norm(self.omega)
+        if n < 1e-9:
+            raise ValueError("axis direction omega must be non-zero")
+        self.omega = self.omega / n
+        self.q_m = np.asarray(self.q_m, dtype=float).reshape(3)
+        if self.sign not in (1, -1):
+            raise ValueError(f"sign must be +1 or -1, got {self.sign}")
+        if not self.gear_ratio > 0:
+            raise ValueError(f"gear_ratio must be positive, got {self.gear_ratio}")
+        lo, hi = (float(v) for v in self.limits_rad)
+        if not lo < hi:
+            raise ValueError(f"limits_rad must be (low, high) with low < high, got {self.limits_rad}")
+        self.limits_rad = (lo, hi)
+
+    @property
+    def rad_per_tick(self) -> float:
+        return 2.0 * np.pi / (TICKS_PER_MOTOR_TURN * self.gear_ratio)
+
+    @property
+    def screw(self) -> np.ndarray:
+        return screw_axis(self.omega, self.q_m)
+
+    def ticks_to_rad(self, ticks):
+        return self.sign * (np.asarray(ticks, dtype=float) - self.zero_ticks) * self.rad_per_tick
+
+    def rad_to_ticks(self, angle_rad):
+        """Inverse of :meth:`ticks_to_rad`, rounded to whole ticks (what a servo accepts)."""
+        return np.rint(np.asarray(angle_rad, dtype=float) / (self.sign * self.rad_per_tick) + self.zero_ticks).astype(np.int64)
+
+    def clip(self, angle_rad):
+        return np.clip(angle_rad, *self.limits_rad)
+
+    def to_dict(self) -> dict:
+        return {
+            "servo_id": int(self.servo_id),
+            "omega": self.omega.tolist(),
+            "q_m": self.q_m.tolist(),
+            "zero_ticks": float(self.zero_ticks),
+            "sign": int(self.sign),
+            "gear_ratio": float(self.gear_ratio),
+            "limits_rad": list(self.limits_rad),
+        }
+
+
+@dataclass
+class GimbalModel:
+    """A calibrated gimbal: two axes, the home camera pose and the base pose in the world."""
+
+    camera: str
+    pan: AxisModel
+    tilt: AxisModel
+    M_gimbal_cam: np.ndarray = field(default_factory=lambda: np.eye(4))
+    T_world_gimbal: np.ndarray = field(default_factory=lambda: np.eye(4))
+
+    def __post_init__(self) -> None:
+        self.M_gimbal_cam = np.asarray(self.M_gimbal_cam, dtype=float).reshape(4, 4)
+        self.T_world_gimbal = np.asarray(self.T_world_gimbal, dtype=float).reshape(4, 4)
+
+    def T_gimbal_cam(self, pan_rad, tilt_rad) -> np.ndarray:
+        return gimbal_pose(self.M_gimbal_cam, self.pan.screw, self.tilt.screw, pan_rad, tilt_rad)
+
+    def T_world_cam(self, pan_rad, tilt_rad) -> np.ndarray:
+        return self.T_world_gimbal @ self.T_gimbal_cam(pan_rad, tilt_rad)
+
+    def angles_from_ticks(self, pan_ticks, tilt_ticks) -> tuple[np.ndarray, np.ndarray]:
+        return self.pan.ticks_to_rad(pan_ticks), self.tilt.ticks_to_rad(tilt_ticks)
