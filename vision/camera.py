@@ -47,6 +47,9 @@ class CameraModel:
             raise InputError(f"dist must have 4, 5, 8 or 12 coefficients, got {len(self.dist)}")
         if not (self.K[0, 0] > 0 and self.K[1, 1] > 0):
             raise InputError(f"K must have positive focal lengths, got fx={self.K[0, 0]}, fy={self.K[1, 1]}")
+        if abs(self.K[0, 1]) > 1e-12 or np.any(self.K[2] != [0, 0, 1]) or self.K[1, 0] != 0:
+            # OpenCV's projection ignores skew; accepting it would make the two disagree.
+            raise InputError(f"K must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (no skew), got {self.K.tolist()}")
         w, h = (int(v) for v in self.image_size)
         if w <= 0 or h <= 0:
             raise InputError(f"image_size must be positive (width, height), got {self.image_size}")
@@ -75,7 +78,7 @@ class CameraModel:
 
     def normalized_to_pixels(self, xyd: np.ndarray) -> np.ndarray:
         K = self.K
-        u = K[0, 0] * xyd[..., 0] + K[0, 1] * xyd[..., 1] + K[0, 2]
+        u = K[0, 0] * xyd[..., 0] + K[0, 2]
         v = K[1, 1] * xyd[..., 1] + K[1, 2]
         return np.stack([u, v], -1)
 

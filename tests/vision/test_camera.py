@@ -4,7 +4,7 @@ import pytest
 
 from vision.camera import CameraModel
 
-K = np.array([[2727.0, 0.4, 812.3], [0, 2727.5, 617.8], [0, 0, 1]])
+K = np.array([[2727.0, 0.0, 812.3], [0, 2727.5, 617.8], [0, 0, 1]])
 DISTS = [
     [-0.12, 0.08, 4e-4, -3e-4, 0.01],
     [-0.1, 0.05, 1e-3, -1e-3, 0.01, 0.02, 0.01, 0.003],
@@ -42,3 +42,8 @@ def test_yaml_round_trip_and_bad_field():
     assert back.image_size == cam.image_size
     with pytest.raises(ValueError, match=r"cam0.K: expected a 3x3"):
         CameraModel.from_dict({"K": [1, 2], "dist": [0] * 5, "image_size": [10, 10]}, "cam0")
+
+
+def test_skew_is_rejected_because_opencv_ignores_it():
+    with pytest.raises(ValueError, match="no skew"):
+        CameraModel([[1000, 0.5, 10], [0, 1000, 10], [0, 0, 1]], np.zeros(5), (20, 20))
