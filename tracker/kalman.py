@@ -1,0 +1,213 @@
+"""Kalman filter of the crane-tip position (filterpy), with an innovation gate and bridging.
+
+State, world frame, SI units: constant velocity ``[p (3), v (3)]`` or constant acceleration
+``[p (3), v (3), a (3)]``. Process noise is the discrete piecewise white-noise model
+(filterpy's ``Q_discrete_white_noise``) with the assumed maximum acceleration of the tip as its
+standard deviation (CV: white acceleration; CA: piecewise-constant acceleration increments of
+that size per step): the crane's boom is
+hydraulic and heavy, so its accelerations are bounded, and a filter tuned to that bound lags
+little while still smoothing the millimetre noise of triangulation.
+
+Measurements are gated on the squared Mahalanobis distance of the innovation
+(``y^T S^-1 y``, chi-square with 3 degrees of freedom): a mismatched marker or a bad
+triangulation is rejected instead of dragging the estimate. When no measurement arrives (board
+occluded, one camera lost) the filter only predicts; its covariance grows, so the gate widens
+and the regions of interest grow with it, until ``max_bridge_s`` without a measurement declares
+the track lost and the next measurement starts a new one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from filterpy.common import Q_discrete_white_noise
+from filterpy.kalman import KalmanFilter
+from scipy.stats import chi2
+
+MODELS = ("cv", "ca")
+
+
+@dataclass(frozen=True)
+class FilterOutput:
+    """Result of one :meth:`TipKalman.step`.
+
+    Attributes
+    ----------
+    t_ns : time of the estimate [ns].
+    position_m, velocity_m_s : (3,) filtered state, world frame; None if the filter has no track.
+    cov_position_m2 : (3, 3) covariance of the position [m^2]; None without a track.
+    accepted : the measurement was used.
+    gated : a measurement was given and rejected by the innovation gate.
+    mahalanobis2 : squared Mahalanobis distance of the innovation (NaN without measurement).
+    initialised : this step started a new track from the measurement.
+    """
+
+    t_ns: int
+    position_m: np.ndarray | None
+    velocity_m_s: np.ndarray | None
+    cov_position_m2: np.ndarray | None
+    accepted: bool = False
+    gated: bool = False
+    mahalanobis2: float = float("nan")
+    initialised: bool = False
+
+
+class TipKalman:
+    """Tip tracker on :class:`filterpy.kalman.KalmanFilter` with variable time steps.
+
+    Parameters
+    ----------
+    model : "cv" (constant velocity, 6 states) or "ca" (constant acceleration, 9 states).
+    max_accel_m_s2 : assumed maximum acceleration of the tip [m/s^2] (process noise scale).
+    meas_sigma_m : standard deviation of one tip measurement per axis [m].
+    gate_probability : the gate keeps this fraction of good measurements (chi-square, 3 dof).
+    max_bridge_s : longest prediction-only interval before the track is dropped [s].
+    reinit_after_gated : this many consecutive gated measurements restart the track at the
+        newest one (the target really moved, e.g. re-acquired after a long occlusion).
+    init_velocity_sigma_m_s : prior standard deviation of the velocity of a new track [m/s].
+    """
+
+    def __init__(
+        self,
+        model: str = "cv",
+        *,
+        max_accel_m_s2: float = 3.0,
+        meas_sigma_m: float = 0.002,
+        gate_probability: float = 0.9999,
+        max_bridge_s: float = 1.5,
+        reinit_after_gated: int = 5,
+        init_velocity_sigma_m_s: float = 2.0,
+    ):
+        if model not in MODELS:
+            raise ValueError(f"model must be one of {MODELS}, got {model!r}")
+        if not max_accel_m_s2 > 0 or not meas_sigma_m > 0:
+            raise ValueError("max_accel_m_s2 and meas_sigma_m must be positive")
+        if not 0 < gate_probability < 1:
+            raise ValueError(f"gate_probability must be in (0, 1), got {gate_probability}")
+        self.model = model
+        self.order = 2 if model == "cv" else 3
+        self.n = 3 * self.order
+        self.max_accel_m_s2 = float(max_accel_m_s2)
+        self.meas_sigma_m = float(meas_sigma_m)
+        self.gate_chi2 = float(chi2.ppf(gate_probability, 3))
+        self.max_bridge_ns = int(max_bridge_s * 1e9)
+        self.reinit_after_gated = int(reinit_after_gated)
+        self.init_velocity_sigma_m_s = float(init_velocity_sigma_m_s)
+        self.kf = KalmanFilter(dim_x=self.n, dim_z=3)
+        self.kf.H = np.hstack([np.eye(3), np.zeros((3, self.n - 3))])
+        self.kf.R = np.eye(3) * self.meas_sigma_m**2
+        self.t_ns: int | None = None
+        self.t_last_measurement_ns: int | None = None
+        self.consecutive_gated = 0
+        self.n_gated = 0
+        self.n_tracks = 0
+
+    # ------------------------------------------------------------------ model
+    def _F(self, dt: float) -> np.ndarray:
+        if self.order == 2:
+            blk = np.array([[1.0, dt], [0.0, 1.0]])
+        else:
+            blk = np.array([[1.0, dt, 0.5 * dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
+        return np.kron(blk, np.eye(3))
+
+    def _Q(self, dt: float) -> np.ndarray:
+        return Q_discrete_white_noise(
+            dim=self.order, dt=dt, var=self.max_accel_m_s2**2, block_size=3, order_by_dim=False
+        )
+
+    @property
+    def has_track(self) -> bool:
+        return self.t_ns is not None
+
+    def reset(self) -> None:
+        self.t_ns = None
+        self.t_last_measurement_ns = None
+        self.consecutive_gated = 0
+
+    def _init(self, t_ns: int, z: np.ndarray, R: np.ndarray) -> None:
+        x = np.zeros((self.n, 1))
+        x[:3, 0] = z
+        P = np.zeros((self.n, self.n))
+        P[:3, :3] = R
+        P[3:6, 3:6] = np.eye(3) * self.init_velocity_sigma_m_s**2
+        if self.order == 3:
+            P[6:9, 6:9] = np.eye(3) * (3 * self.max_accel_m_s2) ** 2
+        self.kf.x = x
+        self.kf.P = P
+        self.t_ns = int(t_ns)
+        self.t_last_measurement_ns = int(t_ns)
+        self.consecutive_gated = 0
+        self.n_tracks += 1
+
+    def _output(self, **kw) -> FilterOutput:
+        if self.t_ns is None:
+            return FilterOutput(t_ns=kw.pop("t_ns"), position_m=None, velocity_m_s=None, cov_position_m2=None, **kw)
+        x = self.kf.x[:, 0]
+        return FilterOutput(
+            t_ns=self.t_ns,
+            position_m=x[:3].copy(),
+            velocity_m_s=x[3:6].copy(),
+            cov_position_m2=self.kf.P[:3, :3].copy(),
+            **{k: v for k, v in kw.items() if k != "t_ns"},
+        )
+
+    # ------------------------------------------------------------------ use
+    def predict(self, t_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """Predicted (position_m (3,), velocity_m_s (3,), cov_position_m2 (3, 3)) at ``t_ns``.
+
+        Does not change the filter (used for regions of interest and control at any time, also
+        slightly in the past). None without a track or beyond ``max_bridge_s``.
+        """
+        if self.t_ns is None or self.t_last_measurement_ns is None:
+            return None
+        if t_ns - self.t_last_measurement_ns > self.max_bridge_ns:
+            return None
+        dt = (t_ns - self.t_ns) * 1e-9
+        F = self._F(dt)
+        x = F @ self.kf.x[:, 0]
+        P = F @ self.kf.P @ F.T + (self._Q(abs(dt)) if dt != 0 else 0.0)
+        return x[:3], x[3:6], P[:3, :3]
+
+    def step(self, t_ns: int, z_m: np.ndarray | None = None, R_m2: np.ndarray | None = None) -> FilterOutput:
+        """Advance the filter to ``t_ns`` and fuse the measurement ``z_m`` (3,) if given.
+
+        ``R_m2`` (3, 3) overrides the measurement covariance for this step. Measurements older
+        than the filter's time are ignored (the loop processes pairs in time order).
+        """
+        t_ns = int(t_ns)
+        R = self.kf.R if R_m2 is None else np.asarray(R_m2, dtype=float).reshape(3, 3)
+        z = None if z_m is None else np.asarray(z_m, dtype=float).reshape(3)
+        if z is not None and not np.all(np.isfinite(z)):
+            z = None
+        if self.t_ns is not None and self.t_last_measurement_ns is not None:
+            if t_ns - self.t_last_measurement_ns > self.max_bridge_ns:
+                self.reset()  # lost for too long: the prediction means nothing any more
+        if self.t_ns is None:
+            if z is None:
+                return self._output(t_ns=t_ns)
+            self._init(t_ns, z, R)
+            return self._output(accepted=True, initialised=True)
+        if t_ns < self.t_ns:
+            return self._output(gated=z is not None)
+        dt = (t_ns - self.t_ns) * 1e-9
+        if dt > 0:
+            self.kf.predict(F=self._F(dt), Q=self._Q(dt))
+            self.t_ns = t_ns
+        if z is None:
+            return self._output()
+        H = self.kf.H
+        y = z - (H @ self.kf.x)[:, 0]
+        S = H @ self.kf.P @ H.T + R
+        d2 = float(y @ np.linalg.solve(S, y))
+        if d2 > self.gate_chi2:
+            self.n_gated += 1
+            self.consecutive_gated += 1
+            if self.consecutive_gated >= self.reinit_after_gated:
+                self._init(t_ns, z, R)
+                return self._output(accepted=True, initialised=True, mahalanobis2=d2)
+            return self._output(gated=True, mahalanobis2=d2)
+        self.kf.update(z, R=R)
+        self.t_last_measurement_ns = t_ns
+        self.consecutive_gated = 0
+        return self._output(accepted=True, mahalanobis2=d2)
