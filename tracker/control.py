@@ -1,0 +1,565 @@
+"""Gimbal control: a PID per axis on the image error, and its gain design with python-control.
+
+Loop structure (one gimbal axis; the seed's "PID algorithms control servo drives based on image
+feedbacks"): every stereo frame the tracker measures where the tracked marker is in the image,
+converts the pixel error into an angle error (small-angle, through the focal length and the
+gimbal's Jacobian), and a PID turns it into a *rate* of the goal angle [rad/s]. The rate is
+integrated into the goal position written to the servo (the DYNAMIXEL runs in position mode
+with a profile velocity/acceleration), so the outer loop sees the plant
+
+    P(s) = 1/s · G_servo(s) · exp(-s·T_delay)
+
+with ``G_servo`` a first- (or second-) order lag of the servo's own position loop and
+``T_delay`` the latency exposure -> detection -> goal written, plus half a frame for the
+zero-order hold. The integrator in the plant makes a P controller type 1 (a fixed target is
+centred); the PID's integral makes it type 2, so a target moving at constant angular rate
+(constant slewing) is followed without a lag, and the Kalman filter's predicted angular rate
+enters as feed-forward on top.
+
+:func:`design_gains` chooses gains that meet a phase-margin target on that model (the delay
+through :func:`control.pade`), :func:`margins` reports gain/phase margin, crossover, bandwidth
+and the closed-loop step response (:func:`control.step_info`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from vision.camera import CameraModel
+from vision.gimbal import GimbalModel
+from vision.transforms import exp_so3
+
+# DYNAMIXEL control-table units (Protocol 2.0, MX series)
+PROFILE_VELOCITY_RPM_PER_UNIT = 0.229
+PROFILE_ACCELERATION_RPM2_PER_UNIT = 214.577
+
+
+# ====================================================================== PID
+@dataclass
+class PID:
+    """A discrete PID for one axis with anti-windup, output limits and feed-forward.
+
+    ``u = kp·e + I + D + ff``, clipped to ``output_limits``. The integral uses back-calculation
+    (the difference between the clipped and the unclipped output is fed back into the integrator
+    with time constant ``tracking_time_s``) and a hard clamp ``integral_limit``, so a long
+    saturation (target out of reach, servo too slow, soft limit) does not wind it up. The
+    derivative acts on the *measurement* when one is given (no kick when the target jumps, e.g.
+    on re-acquisition), on the error otherwise, through a first-order filter with time constant
+    ``derivative_filter_s``.
+
+    Units are the caller's; in the tracker the error is in rad and the output in rad/s.
+    """
+
+    kp: float
+    ki: float = 0.0
+    kd: float = 0.0
+    output_limits: tuple[float, float] = (-math.inf, math.inf)
+    integral_limit: float = math.inf
+    derivative_filter_s: float = 0.02
+    tracking_time_s: float | None = None
+    integral: float = field(default=0.0, init=False)
+    derivative: float = field(default=0.0, init=False)
+    _last_x: float | None = field(default=None, init=False, repr=False)
+    saturated: bool = field(default=False, init=False)
+
+    def __post_init__(self) -> None:
+        lo, hi = (float(v) for v in self.output_limits)
+        if not lo < hi:
+            raise ValueError(f"output_limits must be (low, high) with low < high, got {self.output_limits}")
+        self.output_limits = (lo, hi)
+        if self.integral_limit < 0:
+            raise ValueError(f"integral_limit must be >= 0, got {self.integral_limit}")
+        if self.derivative_filter_s < 0:
+            raise ValueError(f"derivative_filter_s must be >= 0, got {self.derivative_filter_s}")
+
+    @property
+    def _tt(self) -> float:
+        if self.tracking_time_s is not None:
+            return float(self.tracking_time_s)
+        # Åström's rule of thumb: Tt = sqrt(Ti·Td), or Ti for a PI.
+        if self.ki > 0 and self.kp > 0:
+            ti = self.kp / self.ki
+            td = self.kd / self.kp
+            return math.sqrt(ti * td) if td > 0 else ti
+        return 1.0
+
+    def reset(self, integral: float = 0.0) -> None:
+        self.integral = float(integral)
+        self.derivative = 0.0
+        self._last_x = None
+        self.saturated = False
+
+    def update(
+        self,
+        error: float,
+        dt_s: float,
+        *,
+        measurement: float | None = None,
+        feedforward: float = 0.0,
+        limits: tuple[float, float] | None = None,
+    ) -> float:
+        """One step. ``limits`` (optional) narrows the output range for this step only (e.g.
+        the rate that would cross a soft angle limit); the integrator sees that saturation too."""
+        if not dt_s > 0:
+            raise ValueError(f"dt_s must be positive, got {dt_s}")
+        error = float(error)
+        # derivative on the measurement (sign: d(error) = -d(measurement) for a fixed setpoint)
+        x = -float(measurement) if measurement is not None else error
+        if self._last_x is None:
+            raw_d = 0.0
+        else:
+            raw_d = (x - self._last_x) / dt_s
+        self._last_x = x
+        alpha = dt_s / (self.derivative_filter_s + dt_s)
+        self.derivative += alpha * (raw_d - self.derivative)
+        u_unsat = self.kp * error + self.integral + self.kd * self.derivative + float(feedforward)
+        lo, hi = self.output_limits
+        if limits is not None:
+            lo, hi = max(lo, float(limits[0])), min(hi, float(limits[1]))
+            if lo > hi:  # contradictory ranges: respect the hard output limits' side nearest
+                lo = hi = min(max(0.0, lo), hi) if hi >= 0 else hi
+        u = min(max(u_unsat, lo), hi)
+        self.saturated = u != u_unsat
+        # back-calculation anti-windup, then a hard clamp
+        self.integral += (self.ki * error + (u - u_unsat) / self._tt) * dt_s
+        self.integral = min(max(self.integral, -self.integral_limit), self.integral_limit)
+        return u
+
+
+# ====================================================================== gimbal axis controller
+@dataclass(frozen=True)
+class AxisCommand:
+    """What the controller asks of one gimbal for this frame."""
+
+    goal_rad: tuple[float, float]  # (pan, tilt) goal angles, gimbal joint angles [rad]
+    rate_rad_s: tuple[float, float]  # (pan, tilt) PID outputs (goal-angle rates) [rad/s]
+    error_rad: tuple[float, float]  # (pan, tilt) joint-space angle error [rad]
+
+
+@dataclass(frozen=True)
+class ControlGains:
+    """PID gains of one axis (error rad -> goal rate rad/s) and the limits used with them."""
+
+    kp: float  # [1/s]
+    ki: float  # [1/s²]
+    kd: float = 0.0  # [-]
+    derivative_filter_s: float = 0.02
+    max_rate_rad_s: float = 2.0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _joint_jacobian_cam(gimbal: GimbalModel, pan_rad: float, tilt_rad: float) -> np.ndarray:
+    """(3, 2): camera-frame angular velocity per unit pan and tilt rate (spatial PoE Jacobian)."""
+    w_pan = gimbal.pan.omega
+    w_tilt = exp_so3(w_pan * pan_rad) @ gimbal.tilt.omega  # tilt axis is carried by pan
+    R_gimbal_cam = gimbal.T_gimbal_cam(pan_rad, tilt_rad)[:3, :3]
+    return R_gimbal_cam.T @ np.stack([w_pan, w_tilt], axis=1)
+
+
+class AxisController:
+    """Pan/tilt control of one gimbal from the image error of its tracked target.
+
+    Parameters
+    ----------
+    gimbal : the gimbal model (axes, home pose); used for the image Jacobian, the soft limits
+        (``gimbal.pan.limits_rad`` narrowed by ``soft_margin_rad``) and for aiming from 3D.
+    camera : intrinsics of the camera on it (focal length for the small-angle conversion).
+    gains : pan and tilt gains (one :class:`ControlGains` for both, or a pair).
+    max_lead_rad : how far the goal may run ahead of the measured angle. The servo's own velocity
+        limit would otherwise let the integrated goal wind up far beyond the axis.
+    """
+
+    def __init__(
+        self,
+        gimbal: GimbalModel,
+        camera: CameraModel,
+        gains: ControlGains | tuple[ControlGains, ControlGains],
+        *,
+        soft_margin_rad: float = math.radians(2.0),
+        max_lead_rad: float = math.radians(5.0),
+    ) -> None:
+        self.gimbal = gimbal
+        self.camera = camera
+        g = (gains, gains) if isinstance(gains, ControlGains) else tuple(gains)
+        self.gains = g
+        self.pids = tuple(
+            PID(
+                kp=gi.kp,
+                ki=gi.ki,
+                kd=gi.kd,
+                derivative_filter_s=gi.derivative_filter_s,
+                output_limits=(-gi.max_rate_rad_s, gi.max_rate_rad_s),
+                integral_limit=gi.max_rate_rad_s,
+            )
+            for gi in g
+        )
+        self.limits_rad = tuple(
+            (ax.limits_rad[0] + soft_margin_rad, ax.limits_rad[1] - soft_margin_rad)
+            for ax in (gimbal.pan, gimbal.tilt)
+        )
+        self.max_lead_rad = float(max_lead_rad)
+        self.goal_rad: np.ndarray | None = None
+
+    def reset(self, pan_rad: float | None = None, tilt_rad: float | None = None) -> None:
+        for p in self.pids:
+            p.reset()
+        self.goal_rad = None if pan_rad is None else np.array([pan_rad, tilt_rad], dtype=float)
+
+    # -------------------------------------------------------------- geometry
+    def error_to_joint_rad(self, error_px, pan_rad: float, tilt_rad: float) -> np.ndarray:
+        """Image error (ex, ey) [px] (target minus set-point, OpenCV axes) -> joint-space
+        (pan, tilt) angle error [rad] that would bring the target onto the set-point.
+
+        Small angle: the target ray is (ex/fx, ey/fy, 1) in the camera frame; the camera rotation
+        that turns its optical axis onto it is φ = (-ey/fy, ex/fx, 0); the two joint angles that
+        best produce φ come from the x/y rows of the gimbal Jacobian (roll does not move the axis).
+        """
+        ex, ey = (float(v) for v in error_px)
+        phi_cam = np.array([-ey / self.camera.fy, ex / self.camera.fx, 0.0])
+        J = _joint_jacobian_cam(self.gimbal, pan_rad, tilt_rad)
+        # only the two rotations that move the optical axis matter; the roll (z) row is free
+        return np.linalg.lstsq(J[:2], phi_cam[:2], rcond=None)[0]
+
+    def feedforward_rad_s(self, p_world_m, v_world_m_s, pan_rad: float, tilt_rad: float) -> np.ndarray:
+        """Joint rates [rad/s] that keep a target at ``p_world_m`` moving with ``v_world_m_s``
+        (e.g. the Kalman filter's state) still in the image: the line-of-sight angular velocity
+        ``p × v / |p|²`` in the camera frame mapped through the Jacobian."""
+        T_world_cam = self.gimbal.T_world_cam(pan_rad, tilt_rad)
+        R = T_world_cam[:3, :3]
+        p_c = R.T @ (np.asarray(p_world_m, float) - T_world_cam[:3, 3])
+        v_c = R.T @ np.asarray(v_world_m_s, float)
+        w_los = np.cross(p_c, v_c) / max(float(p_c @ p_c), 1e-9)
+        J = _joint_jacobian_cam(self.gimbal, pan_rad, tilt_rad)
+        return np.linalg.lstsq(J[:2], w_los[:2], rcond=None)[0]
+
+    def aim_angles(self, p_world_m, pan_rad: float, tilt_rad: float, *, iterations: int = 8) -> np.ndarray:
+        """Joint angles (pan, tilt) that put ``p_world_m`` on the optical axis (Gauss-Newton from
+        the current angles; used to point a camera that lost its target from the 3D estimate)."""
+        q = np.array([pan_rad, tilt_rad], dtype=float)
+        p = np.asarray(p_world_m, dtype=float)
+        for _ in range(iterations):
+            T = self.gimbal.T_world_cam(q[0], q[1])
+            p_c = T[:3, :3].T @ (p - T[:3, 3])
+            if p_c[2] <= 1e-6:  # behind the camera: the small-angle step is meaningless
+                break
+            err_px = (p_c[0] / p_c[2] * self.camera.fx, p_c[1] / p_c[2] * self.camera.fy)
+            dq = self.error_to_joint_rad(err_px, q[0], q[1])
+            q = q + dq
+            if np.max(np.abs(dq)) < 1e-9:
+                break
+        return np.array([np.clip(q[i], *self.limits_rad[i]) for i in range(2)])
+
+    # -------------------------------------------------------------- control step
+    def update(
+        self,
+        error_px,
+        pan_rad: float,
+        tilt_rad: float,
+        dt_s: float,
+        *,
+        feedforward_rad_s=(0.0, 0.0),
+    ) -> AxisCommand:
+        """One control step for a frame with the target seen.
+
+        Parameters
+        ----------
+        error_px : (ex, ey) target minus set-point [px].
+        pan_rad, tilt_rad : the axis angles at the frame's exposure (from the encoders).
+        dt_s : time since the previous step [s].
+        feedforward_rad_s : (pan, tilt) rates added to the PID output [rad/s].
+        """
+        e = self.error_to_joint_rad(error_px, pan_rad, tilt_rad)
+        meas = np.array([pan_rad, tilt_rad], dtype=float)
+        if self.goal_rad is None:
+            self.goal_rad = meas.copy()
+        goal = np.empty(2)
+        rates = np.empty(2)
+        for i, pid in enumerate(self.pids):
+            lo, hi = self.limits_rad[i]
+            # never let the goal run further than max_lead ahead of the axis, nor past a soft limit
+            g_lo = max(lo, meas[i] - self.max_lead_rad)
+            g_hi = min(hi, meas[i] + self.max_lead_rad)
+            g0 = min(max(self.goal_rad[i], g_lo), g_hi)
+            rate_lim = ((g_lo - g0) / dt_s, (g_hi - g0) / dt_s)
+            # derivative on measurement: the target's angle is meas + e; the D term acts on meas
+            rates[i] = pid.update(e[i], dt_s, measurement=meas[i], feedforward=float(feedforward_rad_s[i]), limits=rate_lim)
+            goal[i] = min(max(g0 + rates[i] * dt_s, g_lo), g_hi)
+        self.goal_rad = goal
+        return AxisCommand(goal_rad=(float(goal[0]), float(goal[1])), rate_rad_s=(float(rates[0]), float(rates[1])), error_rad=(float(e[0]), float(e[1])))
+
+    def hold(self, pan_rad: float, tilt_rad: float) -> AxisCommand:
+        """No measurement this frame: keep the goal, let the integrator rest."""
+        if self.goal_rad is None:
+            self.goal_rad = np.array([pan_rad, tilt_rad], dtype=float)
+        return AxisCommand(goal_rad=(float(self.goal_rad[0]), float(self.goal_rad[1])), rate_rad_s=(0.0, 0.0), error_rad=(0.0, 0.0))
+
+
+# ====================================================================== model and gain design
+@dataclass(frozen=True)
+class ServoAxisPlant:
+    """Linear model of one gimbal axis as the outer (image) loop sees it.
+
+    Attributes
+    ----------
+    servo_time_constant_s : the servo position loop's lag (DYNAMIXEL MX position mode with a
+        profile: about 30-60 ms to settle 63 % of a small step).
+    servo_damping : None for a first-order lag, else ζ of a second-order lag with ωn = 1/τ.
+    loop_delay_s : exposure -> detection -> goal written [s] (40-60 ms at 30 Hz).
+    sample_period_s : control period (one stereo frame) [s]; the zero-order hold adds T/2 delay.
+    max_velocity_rad_s : the profile velocity at the gimbal axis (after the gear) [rad/s];
+        not in the linear model, used as the controller's rate limit and in the step simulation.
+    pade_order : order of the Padé approximation of the delay.
+    """
+
+    servo_time_constant_s: float = 0.04
+    servo_damping: float | None = None
+    loop_delay_s: float = 0.05
+    sample_period_s: float = 1.0 / 30.0
+    max_velocity_rad_s: float = 1.5
+    pade_order: int = 4
+
+    def __post_init__(self) -> None:
+        for name in ("servo_time_constant_s", "sample_period_s", "max_velocity_rad_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.loop_delay_s < 0:
+            raise ValueError(f"loop_delay_s must be >= 0, got {self.loop_delay_s}")
+
+    @classmethod
+    def from_dynamixel_profile(
+        cls,
+        profile_velocity: int,
+        gear_ratio: float,
+        *,
+        servo_time_constant_s: float = 0.04,
+        loop_delay_s: float = 0.05,
+        rate_hz: float = 30.0,
+    ) -> ServoAxisPlant:
+        """Model from the DYNAMIXEL profile velocity (0.229 rev/min units) and the extra gear."""
+        motor_rad_s = profile_velocity * PROFILE_VELOCITY_RPM_PER_UNIT * 2 * math.pi / 60.0
+        return cls(
+            servo_time_constant_s=servo_time_constant_s,
+            loop_delay_s=loop_delay_s,
+            sample_period_s=1.0 / rate_hz,
+            max_velocity_rad_s=motor_rad_s / gear_ratio,
+        )
+
+    @property
+    def total_delay_s(self) -> float:
+        return self.loop_delay_s + 0.5 * self.sample_period_s
+
+    def transfer_function(self):
+        """P(s) from goal-angle rate [rad/s] to axis angle seen in the image [rad]."""
+        import control as ct
+
+        tau = self.servo_time_constant_s
+        if self.servo_damping is None:
+            servo = ct.tf([1.0], [tau, 1.0])
+        else:
+            wn = 1.0 / tau
+            servo = ct.tf([wn**2], [1.0, 2 * self.servo_damping * wn, wn**2])
+        num, den = ct.pade(self.total_delay_s, self.pade_order)
+        return ct.tf([1.0], [1.0, 0.0]) * servo * ct.tf(num, den)
+
+    def frequency_response(self, w_rad_s: np.ndarray) -> np.ndarray:
+        """Exact P(jω) (true delay, no Padé)."""
+        s = 1j * np.asarray(w_rad_s, float)
+        tau = self.servo_time_constant_s
+        if self.servo_damping is None:
+            servo = 1.0 / (tau * s + 1.0)
+        else:
+            wn = 1.0 / tau
+            servo = wn**2 / (s**2 + 2 * self.servo_damping * wn * s + wn**2)
+        return servo * np.exp(-s * self.total_delay_s) / s
+
+
+def controller_tf(gains: ControlGains):
+    """C(s) = kp + ki/s + kd·s/(Tf·s + 1) as a python-control transfer function."""
+    import control as ct
+
+    s = ct.tf("s")
+    C = gains.kp + gains.ki / s
+    if gains.kd:
+        C = C + gains.kd * s / (gains.derivative_filter_s * s + 1.0)
+    return ct.minreal(ct.tf(C), verbose=False)
+
+
+def _pi_phase_margin(plant: ServoAxisPlant, wc: float, ratio: float) -> tuple[float, float]:
+    """(phase margin [deg], kp) of the PI loop with crossover at wc and its zero at wc/ratio."""
+    P = complex(plant.frequency_response(np.array([wc]))[0])
+    pi_shape = 1.0 + 1.0 / (1j * ratio)  # (kp + ki/(jω))/kp at ω = wc with ki = kp·wc/ratio
+    kp = 1.0 / abs(P * pi_shape)
+    L = kp * P * pi_shape
+    return 180.0 + math.degrees(np.angle(L)), kp
+
+
+def design_gains(
+    plant: ServoAxisPlant | None = None,
+    target_phase_margin_deg: float = 50.0,
+    *,
+    integral_ratio: float = 4.0,
+) -> ControlGains:
+    """Choose PI gains that give ``target_phase_margin_deg`` on the model.
+
+    Loop shaping: the PI zero sits ``integral_ratio`` below the crossover (costing
+    ``atan(1/ratio)`` of phase there), the crossover frequency is found by bisection so the
+    phase margin of ``C·P`` (the exact delay) equals the target, and kp makes |L(jωc)| = 1.
+    The result is then checked with :func:`margins` (Padé delay through python-control); if
+    that model's margin falls short, the crossover is lowered until it does not.
+    No derivative: the image error is noisy and the delay dominates, so D buys little phase.
+    """
+    plant = plant or ServoAxisPlant()
+    if not 0 < target_phase_margin_deg < 90:
+        raise ValueError(f"target_phase_margin_deg must be in (0, 90), got {target_phase_margin_deg}")
+    # the phase of P falls monotonically from -90° (ω->0): bisection on ω for PM(ω) = target
+    lo, hi = 1e-3, 1.0
+    while _pi_phase_margin(plant, hi, integral_ratio)[0] > target_phase_margin_deg and hi < 1e4:
+        hi *= 2.0
+    if _pi_phase_margin(plant, lo, integral_ratio)[0] < target_phase_margin_deg:
+        raise ValueError(
+            f"phase margin {target_phase_margin_deg}° is not reachable with integral_ratio={integral_ratio} "
+            f"(the PI zero alone costs {math.degrees(math.atan(1 / integral_ratio)):.1f}°)"
+        )
+    for _ in range(80):
+        mid = math.sqrt(lo * hi)
+        if _pi_phase_margin(plant, mid, integral_ratio)[0] > target_phase_margin_deg:
+            lo = mid
+        else:
+            hi = mid
+    wc = lo
+    for _ in range(50):
+        _, kp = _pi_phase_margin(plant, wc, integral_ratio)
+        gains = ControlGains(kp=kp, ki=kp * wc / integral_ratio, kd=0.0, max_rate_rad_s=plant.max_velocity_rad_s)
+        if margins(gains, plant, step=False)["phase_margin_deg"] >= target_phase_margin_deg:
+            return gains
+        wc *= 0.98  # Padé model slightly more pessimistic than the exact delay: back off
+    return gains
+
+
+def margins(gains: ControlGains, plant: ServoAxisPlant | None = None, *, step: bool = True) -> dict:
+    """Stability margins and closed-loop figures of the gimbal axis loop.
+
+    Returns a dict with ``gain_margin_db``, ``gain_margin``, ``phase_margin_deg``,
+    ``crossover_rad_s`` (gain crossover), ``phase_crossover_rad_s``, ``bandwidth_hz`` (closed
+    loop, -3 dB), ``delay_margin_ms`` and, with ``step``, the closed-loop step response of the
+    target angle -> camera angle: ``overshoot_pct``, ``rise_time_s``, ``settling_time_s`` (2 %),
+    ``steady_state`` and the ramp following error for 1 rad/s (``ramp_error_rad``, 0 with an integral).
+    """
+    import control as ct
+
+    plant = plant or ServoAxisPlant()
+    P = plant.transfer_function()
+    C = controller_tf(gains)
+    L = C * P
+    gm, pm, sm, wpc, wgc, _wms = ct.stability_margins(L)
+    T = ct.feedback(L, 1)
+    out = {
+        "gains": gains.to_dict(),
+        "plant": asdict(plant),
+        "gain_margin": float(gm),
+        "gain_margin_db": float(20 * math.log10(gm)) if np.isfinite(gm) and gm > 0 else float("inf"),
+        "phase_margin_deg": float(pm),
+        "crossover_rad_s": float(wgc),
+        "crossover_hz": float(wgc / (2 * math.pi)),
+        "phase_crossover_rad_s": float(wpc),
+        "stability_margin": float(sm),  # min distance of the Nyquist curve to -1
+        "delay_margin_ms": float(math.radians(pm) / wgc * 1e3) if wgc > 0 else float("inf"),
+        "bandwidth_hz": float(ct.bandwidth(T) / (2 * math.pi)),
+        "closed_loop_stable": bool(np.all(np.real(ct.poles(T)) < 0)),
+    }
+    if step:
+        t_end = max(20.0 / max(wgc, 1e-3), 1.0)
+        t = np.linspace(0.0, t_end, 4000)
+        info = ct.step_info(T, T=t, SettlingTimeThreshold=0.02)
+        resp = ct.step_response(T, T=t)
+        ramp = ct.forced_response(T, T=t, U=t)
+        out.update(
+            overshoot_pct=float(info["Overshoot"]),
+            rise_time_s=float(info["RiseTime"]),
+            settling_time_s=float(info["SettlingTime"]),
+            peak=float(info["Peak"]),
+            steady_state=float(np.squeeze(resp.outputs)[-1]),
+            ramp_error_rad=float(t[-1] - np.squeeze(ramp.outputs)[-1]),
+        )
+    return out
+
+
+def simulate_step(gains: ControlGains, plant: ServoAxisPlant, step_rad: float = 0.1, duration_s: float = 3.0) -> dict:
+    """Discrete-time simulation of the real loop (PID at the frame rate, true delay in whole
+    samples, servo lag, velocity saturation) for a target step: checks what the linear model
+    cannot (saturation, anti-windup). Returns time [s], target, camera angle and goal arrays."""
+    dt = plant.sample_period_s
+    n = int(round(duration_s / dt))
+    sub = 20  # servo integrated at 20x the frame rate
+    h = dt / sub
+    delay_n = max(0, int(round(plant.loop_delay_s / dt)))
+    pid = PID(gains.kp, gains.ki, gains.kd, output_limits=(-gains.max_rate_rad_s, gains.max_rate_rad_s),
+              integral_limit=gains.max_rate_rad_s, derivative_filter_s=gains.derivative_filter_s)
+    theta = 0.0
+    omega = 0.0
+    goal = 0.0
+    history = [0.0] * (delay_n + 1)  # camera angles at past exposures
+    ts, ths, goals = [], [], []
+    for k in range(n):
+        history.append(theta)
+        seen = history[-1 - delay_n]
+        e = step_rad - seen
+        u = pid.update(e, dt, measurement=seen)
+        goal = goal + u * dt
+        for _ in range(sub):
+            if plant.servo_damping is None:
+                v = (goal - theta) / plant.servo_time_constant_s
+            else:
+                wn = 1.0 / plant.servo_time_constant_s
+                omega += h * (wn**2 * (goal - theta) - 2 * plant.servo_damping * wn * omega)
+                v = omega
+            v = max(-plant.max_velocity_rad_s, min(plant.max_velocity_rad_s, v))
+            omega = v
+            theta += v * h
+        ts.append((k + 1) * dt)
+        ths.append(theta)
+        goals.append(goal)
+    return {"t_s": np.array(ts), "target_rad": np.full(n, step_rad), "angle_rad": np.array(ths), "goal_rad": np.array(goals)}
+
+
+def plot_design(gains: ControlGains, plant: ServoAxisPlant, path) -> None:
+    """Save a Bode plot of the loop gain and the closed-loop step response (linear and the
+    saturated discrete simulation) as a PNG."""
+    import control as ct
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    L = controller_tf(gains) * plant.transfer_function()
+    T = ct.feedback(L, 1)
+    m = margins(gains, plant)
+    w = np.logspace(-1, 3, 600)
+    resp = L(1j * w)
+    fig, ax = plt.subplots(3, 1, figsize=(8, 10))
+    ax[0].semilogx(w, 20 * np.log10(np.abs(resp)))
+    ax[0].axhline(0, color="k", lw=0.5)
+    ax[0].axvline(m["crossover_rad_s"], color="r", ls="--", lw=0.8)
+    ax[0].set_ylabel("|L| [dB]")
+    ax[0].set_title(f"gimbal axis loop: PM {m['phase_margin_deg']:.1f}°, GM {m['gain_margin_db']:.1f} dB, "
+                    f"ωc {m['crossover_rad_s']:.2f} rad/s")
+    ax[1].semilogx(w, np.degrees(np.unwrap(np.angle(resp))))
+    ax[1].axhline(-180, color="k", lw=0.5)
+    ax[1].set_ylabel("∠L [deg]")
+    ax[1].set_xlabel("ω [rad/s]")
+    t = np.linspace(0, max(3.0, m["settling_time_s"] * 1.5 if np.isfinite(m["settling_time_s"]) else 3.0), 1500)
+    sr = ct.step_response(T, T=t)
+    sim = simulate_step(gains, plant, step_rad=0.05, duration_s=float(t[-1]))
+    ax[2].plot(t, np.squeeze(sr.outputs), label="linear model (Padé delay)")
+    ax[2].plot(sim["t_s"], sim["angle_rad"] / 0.05, label="discrete sim, 0.05 rad step, saturation")
+    ax[2].set_xlabel("t [s]")
+    ax[2].set_ylabel("camera angle / target step")
+    ax[2].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
