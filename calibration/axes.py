@@ -1,0 +1,318 @@
+"""Calibration step 2: the two axes of one gimbal from views of a large coded pattern.
+
+The gimbal turns one axis at a time through a wide range while its camera watches a pattern
+that stays fixed relative to the gimbal base. Each frame's pattern pose (solvePnP) and the
+encoder readings give, in closed form:
+
+- the relative camera motions ``T_cam_r_cam_i = T_cam_r_pattern · T_cam_i_pattern⁻¹`` of one
+  sweep are screw motions about the moving axis (expressed in the camera frame of the reference
+  frame r): the rotation vectors, regressed on the encoder tick differences, give the axis
+  direction, the encoder sign and a gear-ratio check; ``(I − R_i) q = t_i − ω (ω·t_i)`` gives a
+  point on the axis (the seed's circle fits of the pattern paths, done with all frames at once);
+- the tilt axis is fixed in the camera frame; the pan axis seen at tilt θ_t0 maps back to home
+  through ``exp([S_tilt] θ_t0)``;
+
+then a bundle adjustment over every corner of every frame refines both screw axes, the pattern
+pose(s), the backlash of each axis (when the data approach stops from both directions) and,
+optionally, the intrinsics, with a robust loss.
+
+Conventions of the result (documented in the rig file's provenance):
+
+- base frame = camera frame at home, ``M_gimbal_cam = I`` (:func:`calibration.bundle.canonical_base`
+  re-expresses it with z along the pan axis);
+- home = the encoder readings ``zero_ticks``: taken from the input rig when given, otherwise the
+  middle of the swept tick range of each axis;
+- ω_pan points "up" (against the camera's y axis at home), ω_tilt along the camera's +x at
+  home; the encoder sign follows from the data.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from calibration.bundle import GIMBAL, Bundle, GimbalState, Observations
+from vision.camera import CameraModel
+from vision.errors import EstimationError
+from vision.gimbal import TICKS_PER_MOTOR_TURN, AxisModel, GimbalModel
+from vision.transforms import adjoint, exp_se3, invert_T, log_so3, screw_axis
+
+SWEEP_TAGS = {"pan": 1, "tilt": 2, "grid": 3}
+
+
+@dataclass(frozen=True)
+class PatternView:
+    """One camera frame of a calibration pattern with the encoder readings at that frame.
+
+    ``ids`` (M,) marker ids, ``corners_px`` (M, 4, 2) OpenCV order, OpenCV pixels. ``approach``
+    is the direction (+1/-1, 0 unknown) each axis (pan, tilt) moved last before stopping.
+    ``sweep`` names which axis was being swept ("pan", "tilt") or "grid" for combined poses.
+    """
+
+    pan_ticks: float
+    tilt_ticks: float
+    ids: np.ndarray
+    corners_px: np.ndarray
+    sweep: str = "grid"
+    pattern: str = "pattern"
+    approach: tuple[int, int] = (0, 0)
+    t_ns: int = 0
+
+
+@dataclass(frozen=True)
+class PatternGeometry:
+    """Marker corners of one pattern in its own frame: ``corners_m[id]`` (4, 3) [m]."""
+
+    name: str
+    corners_m: dict[int, np.ndarray]
+
+    @classmethod
+    def from_board(cls, name: str, board) -> PatternGeometry:
+        """From any board with ``all_corners() -> (ids (M,), corners (M, 4, 3))``."""
+        ids, corners = board.all_corners()
+        return cls(name, {int(i): np.asarray(c, float) for i, c in zip(ids, corners, strict=True)})
+
+    def match(self, ids: np.ndarray, corners_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Object points (K, 3) and image points (K, 2) for the detected ids known to this pattern."""
+        P, uv = [], []
+        for i, c in zip(np.asarray(ids).ravel(), np.asarray(corners_px).reshape(-1, 4, 2), strict=True):
+            if int(i) in self.corners_m:
+                P.append(self.corners_m[int(i)])
+                uv.append(c)
+        if not P:
+            return np.zeros((0, 3)), np.zeros((0, 2))
+        return np.concatenate(P), np.concatenate(uv)
+
+
+def solve_pnp(camera: CameraModel, P_obj_m: np.ndarray, uv_px: np.ndarray) -> tuple[np.ndarray, float]:
+    """T_cam_obj (4, 4) and the RMS reprojection error [px] from >= 6 correspondences.
+
+    SQPnP (globally optimal, planar or not) starts, Levenberg-Marquardt refines.
+    """
+    P = np.ascontiguousarray(P_obj_m, dtype=np.float64).reshape(-1, 1, 3)
+    uv = np.ascontiguousarray(uv_px, dtype=np.float64).reshape(-1, 1, 2)
+    if len(P) < 6:
+        raise EstimationError(f"solvePnP needs at least 6 points, got {len(P)}")
+    ok, rvec, tvec = cv2.solvePnP(P, uv, camera.K, camera.dist, flags=cv2.SOLVEPNP_SQPNP)
+    if not ok:
+        raise EstimationError("solvePnP failed")
+    rvec, tvec = cv2.solvePnPRefineLM(P, uv, camera.K, camera.dist, rvec, tvec)
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(rvec)[0]
+    T[:3, 3] = tvec.ravel()
+    pred = camera.project(P.reshape(-1, 3) @ T[:3, :3].T + T[:3, 3])
+    rms = float(np.sqrt(np.mean(np.sum((pred - uv.reshape(-1, 2)) ** 2, 1))))
+    return T, rms
+
+
+@dataclass(frozen=True)
+class AxisFit:
+    """Closed-form fit of one axis from one sweep (in the camera frame of the sweep's reference view)."""
+
+    omega_cam: np.ndarray  # (3,) unit, oriented along +angle of increasing ticks
+    q_cam_m: np.ndarray  # (3,) point on the axis closest to the reference camera centre
+    rad_per_tick: float  # measured |dθ/dticks|
+    span_rad: float  # swept angle range
+    n_views: int
+    ref_view: int  # index into the views list
+    fit_rms_rad: float  # rotation vector residual RMS
+
+
+def fit_axis_from_poses(T_cam_pattern: list[np.ndarray], ticks: np.ndarray, *, name: str = "axis",
+                        min_span_deg: float = 5.0, min_views: int = 4) -> AxisFit:
+    """Axis line from pattern poses during a sweep of one axis (closed form, all frames).
+
+    Parameters
+    ----------
+    T_cam_pattern : K poses (4, 4) of the (fixed) pattern in the moving camera.
+    ticks : (K,) encoder readings of the swept axis.
+    """
+    ticks = np.asarray(ticks, float)
+    K = len(T_cam_pattern)
+    if K < min_views:
+        raise EstimationError(f"{name}: only {K} views with the pattern in sight; need at least {min_views}")
+    r = int(np.argmin(np.abs(ticks - np.median(ticks))))
+    Tr = T_cam_pattern[r]
+    A = [Tr @ invert_T(T) for T in T_cam_pattern]  # T_camr_cami
+    rv = np.array([log_so3(a[:3, :3]) for a in A])
+    dt = ticks - ticks[r]
+    if np.sum(dt**2) <= 0:
+        raise EstimationError(f"{name}: the encoder did not move during the sweep")
+    g = (rv * dt[:, None]).sum(0) / np.sum(dt**2)
+    k = float(np.linalg.norm(g))
+    if k <= 0:
+        raise EstimationError(f"{name}: no rotation seen during the sweep")
+    w = g / k
+    span = k * (ticks.max() - ticks.min())
+    if np.degrees(span) < min_span_deg:
+        raise EstimationError(
+            f"{name}: the sweep covers only {np.degrees(span):.2f} deg; need at least {min_span_deg:g} deg "
+            "to determine the axis (widen the rotation range)")
+    fit_rms = float(np.sqrt(np.mean(np.sum((rv - np.outer(dt, g)) ** 2, 1))))
+    rows, rhs = [], []
+    for a in A:
+        R, t = a[:3, :3], a[:3, 3]
+        rows.append(np.eye(3) - R)
+        rhs.append(t - w * (w @ t))
+    rows.append(w[None, :])
+    rhs.append(np.zeros(1))
+    q = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)[0]
+    return AxisFit(w, q, k, float(span), K, r, fit_rms)
+
+
+@dataclass
+class AxesResult:
+    """Step 2 result for one gimbal (base frame = camera at home, M = I)."""
+
+    model: GimbalModel
+    backlash_rad: np.ndarray  # (2,) pan, tilt (0 when not determined)
+    pan_fit: AxisFit
+    tilt_fit: AxisFit
+    rms_px: float
+    n_views: int
+    n_points: int
+    gear_check: dict  # measured / nominal rad per tick per axis
+    view_poses: list[np.ndarray]  # T_cam_pattern per used view (PnP)
+    view_index: list[int]  # index of each used view in the input list
+    residuals_px: np.ndarray  # (N, 2) final residuals
+    point_view: np.ndarray  # (N,) index into view_index of each residual
+    uv_px: np.ndarray  # (N, 2) observed points
+    pattern_poses: dict[str, np.ndarray]  # T_gimbal_pattern
+    cov: np.ndarray | None = None
+    param_names: list[str] = field(default_factory=list)
+    camera: CameraModel | None = None  # refined intrinsics if requested
+
+
+def _orient(w: np.ndarray, ref: np.ndarray) -> int:
+    return 1 if w @ ref >= 0 else -1
+
+
+def estimate_axes(camera: CameraModel, views: list[PatternView], patterns: list[PatternGeometry], *,
+                  gimbal: str = "gimbal0", servo_ids: tuple[int, int] = (1, 2),
+                  gear_ratio: tuple[float, float] = (3.0, 3.0), zero_ticks: tuple[float, float] | None = None,
+                  limits_rad: tuple[tuple[float, float], tuple[float, float]] | None = None,
+                  refine: bool = True, refine_intrinsics: bool = False, min_span_deg: float = 5.0,
+                  max_pnp_rms_px: float = 3.0) -> AxesResult:
+    """Calibrate the pan and tilt axes of one gimbal (step 2).
+
+    Parameters
+    ----------
+    camera : intrinsics of the gimbal's camera (step 1).
+    views : frames of the pan sweep (``sweep="pan"``, tilt constant), of the tilt sweep
+        (``sweep="tilt"``, pan constant) and optionally combined poses (``"grid"``).
+    patterns : geometry of every pattern the views may contain (matched by marker id).
+    zero_ticks : encoder readings that define home (θ = 0); default the middle of each sweep.
+
+    Raises
+    ------
+    EstimationError if a sweep is missing, too short, or the pattern is not seen often enough.
+    """
+    geo = {p.name: p for p in patterns}
+    used, poses, objpts, imgpts = [], [], [], []
+    for i, v in enumerate(views):
+        if v.pattern not in geo:
+            raise EstimationError(f"{gimbal}: view {i} names unknown pattern '{v.pattern}' (known: {sorted(geo)})")
+        P, uv = geo[v.pattern].match(v.ids, v.corners_px)
+        if len(P) < 8:
+            continue
+        T, rms = solve_pnp(camera, P, uv)
+        if rms > max_pnp_rms_px:
+            continue
+        used.append(i)
+        poses.append(T)
+        objpts.append(P)
+        imgpts.append(uv)
+    if not used:
+        raise EstimationError(f"{gimbal}: the calibration pattern was not seen in any of the {len(views)} views")
+    sweeps = {}
+    for name in ("pan", "tilt"):
+        sel = [j for j, i in enumerate(used) if views[i].sweep == name]
+        if not sel:
+            raise EstimationError(f"{gimbal}: no usable view of the {name} sweep (pattern not seen or sweep missing)")
+        # one pattern per sweep for the closed form: the most frequently seen one
+        pats = [views[used[j]].pattern for j in sel]
+        best = max(set(pats), key=pats.count)
+        sel = [j for j in sel if views[used[j]].pattern == best]
+        col = 0 if name == "pan" else 1
+        tk = np.array([(views[used[j]].pan_ticks, views[used[j]].tilt_ticks)[col] for j in sel])
+        sweeps[name] = (sel, tk, fit_axis_from_poses([poses[j] for j in sel], tk, name=f"{gimbal} {name} sweep",
+                                                     min_span_deg=min_span_deg))
+    nominal = [2 * np.pi / (TICKS_PER_MOTOR_TURN * g) for g in gear_ratio]
+    all_ticks = np.array([(views[i].pan_ticks, views[i].tilt_ticks) for i in used])
+    if zero_ticks is None:
+        zp = 0.5 * (sweeps["pan"][1].min() + sweeps["pan"][1].max())
+        zt = 0.5 * (sweeps["tilt"][1].min() + sweeps["tilt"][1].max())
+        zero_ticks = (float(np.round(zp)), float(np.round(zt)))
+    # --- tilt axis: fixed in the camera frame, expressed at the reference view
+    tf = sweeps["tilt"][2]
+    w_t, q_t = tf.omega_cam, tf.q_cam_m
+    s_t = 1
+    if w_t[0] < 0:  # orient along the camera's +x; the encoder sign absorbs the flip
+        w_t, s_t = -w_t, -1
+    lim = limits_rad or ((-np.pi, np.pi), (-np.pi, np.pi))
+    tilt = AxisModel(servo_ids[1], w_t, q_t, zero_ticks[1], s_t, gear_ratio[1], lim[1])
+    # --- pan axis seen at the pan sweep's tilt angle -> home
+    pf = sweeps["pan"][2]
+    sel_p = sweeps["pan"][0]
+    tilt_ticks_pan = np.median([views[used[j]].tilt_ticks for j in sel_p])
+    th_t0 = float(tilt.ticks_to_rad(tilt_ticks_pan))
+    S_p_cam = screw_axis(pf.omega_cam, pf.q_cam_m)
+    S_p = adjoint(exp_se3(tilt.screw * th_t0)) @ S_p_cam
+    w_p, v_p = S_p[:3], S_p[3:]
+    q_p = np.cross(w_p, v_p)
+    s_p = 1
+    if w_p[1] > 0:  # "up" = against the camera's y axis (y points down in OpenCV)
+        w_p, s_p = -w_p, -1
+    pan = AxisModel(servo_ids[0], w_p, q_p, zero_ticks[0], s_p, gear_ratio[0], lim[0])
+    model = GimbalModel(camera=gimbal, pan=pan, tilt=tilt)
+    gear_check = {"pan": pf.rad_per_tick / nominal[0], "tilt": tf.rad_per_tick / nominal[1]}
+    # --- pattern poses in the base frame from the frame nearest home of each pattern
+    pattern_names = sorted({views[i].pattern for i in used})
+    pattern_poses = {}
+    for pn in pattern_names:
+        js = [j for j, i in enumerate(used) if views[i].pattern == pn]
+        th = np.array([model.angles_from_ticks(*all_ticks[j]) for j in js])
+        j = js[int(np.argmin(np.sum(th**2, 1)))]
+        T_gc = model.T_gimbal_cam(*model.angles_from_ticks(*all_ticks[j]))
+        pattern_poses[pn] = T_gc @ poses[j]
+    # --- observations for the bundle
+    obs = Observations.empty()
+    obj_index = {pn: k for k, pn in enumerate(pattern_names)}
+    for j, i in enumerate(used):
+        v = views[i]
+        obs.add_frame(cam=0, gimbal=0, obj=obj_index[v.pattern], kind=GIMBAL, P_obj_m=objpts[j],
+                      uv_px=imgpts[j], ticks=(v.pan_ticks, v.tilt_ticks), approach=v.approach,
+                      tag=SWEEP_TAGS.get(v.sweep, 0))
+    appr = np.array([views[i].approach for i in used])
+    both = [bool(np.any(appr[:, a] > 0) and np.any(appr[:, a] < 0)) for a in range(2)]
+    state = GimbalState(model, 0)
+    result_cov, names = None, []
+    cam_out = camera
+    if refine:
+        b = Bundle([camera], [state], [pattern_poses[pn] for pn in pattern_names], obs,
+                   refine_intrinsics=refine_intrinsics, refine_backlash=any(both))
+        res = b.solve()
+        cams, gims, objs = b.state_at(res.x)
+        model, back = gims[0]
+        cam_out = cams[0]
+        if not both[0]:
+            back[0] = 0.0
+        if not both[1]:
+            back[1] = 0.0
+        pattern_poses = {pn: objs[k] for k, pn in enumerate(pattern_names)}
+        resid = res.residuals_px
+        rms = res.rms_px
+        result_cov, names = res.cov, res.names
+    else:
+        back = np.zeros(2)
+        b = Bundle([camera], [state], [pattern_poses[pn] for pn in pattern_names], obs,
+                   refine_axes=False, refine_objects=False)
+        resid = b.residuals(np.zeros(0)).reshape(-1, 2)
+        rms = float(np.sqrt(np.mean(np.sum(resid**2, 1))))
+    return AxesResult(model=model, backlash_rad=np.asarray(back, float), pan_fit=pf, tilt_fit=tf,
+                      rms_px=float(rms), n_views=len(used), n_points=len(obs.frame),
+                      gear_check=gear_check, view_poses=poses, view_index=used,
+                      residuals_px=resid, point_view=obs.frame.copy(), uv_px=obs.uv_px.copy(),
+                      pattern_poses=pattern_poses, cov=result_cov, param_names=names, camera=cam_out)

@@ -1,0 +1,88 @@
+"""Recovered-versus-true comparison of calibrated rigs (for ``--sim`` runs and tests only).
+
+Gimbal models with different base frames or home conventions describe the same physics, so
+they are compared through quantities that do not depend on those choices: the axis lines in
+the camera frame at the same encoder readings, the camera poses in the world at the same
+encoder readings, and the crane frame applied to points of the crane's working volume.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from vision.gimbal import GimbalModel
+from vision.transforms import adjoint, exp_se3, invert_T, log_so3
+
+
+def _line_in_cam(model: GimbalModel, pan_ticks: float, tilt_ticks: float, which: str):
+    th_p, th_t = model.angles_from_ticks(pan_ticks, tilt_ticks)
+    T_gc = model.T_gimbal_cam(th_p, th_t)
+    S = model.pan.screw if which == "pan" else adjoint(exp_se3(model.pan.screw * th_p)) @ model.tilt.screw
+    S_cam = adjoint(invert_T(T_gc)) @ S
+    w = S_cam[:3] / np.linalg.norm(S_cam[:3])
+    q = np.cross(w, S_cam[3:])  # point of the line closest to the camera centre
+    # orient the direction by the motion of increasing ticks
+    sign = (model.pan if which == "pan" else model.tilt).sign
+    return w * sign, q
+
+
+def axis_errors(est: GimbalModel, true: GimbalModel, ticks: np.ndarray) -> dict:
+    """Axis direction [deg] and point [mm] errors, in the camera frame, at encoder readings ``ticks`` (K, 2).
+
+    The point error is the distance from the true axis point nearest the camera centre to the
+    estimated line.
+    """
+    out = {"pan_direction_deg": 0.0, "tilt_direction_deg": 0.0, "pan_point_mm": 0.0, "tilt_point_mm": 0.0}
+    for tp, tt in np.atleast_2d(ticks):
+        for which in ("pan", "tilt"):
+            we, qe = _line_in_cam(est, tp, tt, which)
+            wt, qt = _line_in_cam(true, tp, tt, which)
+            ang = np.degrees(np.arccos(np.clip(we @ wt, -1, 1)))
+            d = qt - qe
+            dist = np.linalg.norm(d - we * (we @ d)) * 1e3
+            out[f"{which}_direction_deg"] = max(out[f"{which}_direction_deg"], float(ang))
+            out[f"{which}_point_mm"] = max(out[f"{which}_point_mm"], float(dist))
+    return out
+
+
+def camera_pose_errors(est: GimbalModel, true: GimbalModel, ticks: np.ndarray, *, world: bool = True) -> dict:
+    """Camera centre [mm] and orientation [deg] errors at the same encoder readings (max over ``ticks``).
+
+    With ``world`` the poses are ``T_world_cam`` (includes the base pose); otherwise the
+    motion relative to the first reading (independent of base frame and world).
+    Also splits the orientation error into components about the tilt and pan axes (the
+    physically meaningful encoder zero errors).
+    """
+    ticks = np.atleast_2d(ticks)
+
+    def poses(m: GimbalModel):
+        th = np.array([m.angles_from_ticks(*t) for t in ticks])
+        T = m.T_world_cam(th[:, 0], th[:, 1]) if world else m.T_gimbal_cam(th[:, 0], th[:, 1])
+        if not world:
+            T = invert_T(T[0]) @ T
+        return T
+
+    Te, Tt = poses(est), poses(true)
+    pos = np.linalg.norm(Te[:, :3, 3] - Tt[:, :3, 3], axis=1) * 1e3
+    rv = log_so3(np.einsum("kji,kjl->kil", Te[:, :3, :3], Tt[:, :3, :3]))  # R_est^T R_true, camera frame
+    rot = np.degrees(np.linalg.norm(rv, axis=1))
+    zt, zp = [], []
+    for k, (tp, tt) in enumerate(ticks):
+        wt, _ = _line_in_cam(true, tp, tt, "tilt")
+        wp, _ = _line_in_cam(true, tp, tt, "pan")
+        zt.append(rv[k] @ wt)
+        zp.append(rv[k] @ wp)
+    return {
+        "position_mm": float(pos.max()),
+        "rotation_deg": float(rot.max()),
+        "pan_zero_deg": float(np.degrees(np.abs(np.mean(zp)))),
+        "tilt_zero_deg": float(np.degrees(np.abs(np.mean(zt)))),
+    }
+
+
+def crane_frame_error_mm(T_est: np.ndarray, T_true: np.ndarray, radius_m: float = 4.0) -> float:
+    """Largest displacement [mm] of points of the crane's working volume mapped by the two frames."""
+    g = np.array([[x, y, z] for x in (-radius_m, 0, radius_m) for y in (-radius_m, 0, radius_m) for z in (0.0, 2.0)])
+    pe = g @ T_est[:3, :3].T + T_est[:3, 3]
+    pt = g @ T_true[:3, :3].T + T_true[:3, 3]
+    return float(np.linalg.norm(pe - pt, axis=1).max() * 1e3)

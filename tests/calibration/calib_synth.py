@@ -1,0 +1,98 @@
+"""Synthetic observations for the calibration tests: a true gimbal, patterns, projected corners.
+
+Everything here is test truth; the estimators only receive the PatternView / CrossView lists.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from calibration.axes import PatternGeometry, PatternView
+from vision.camera import CameraModel
+from vision.gimbal import AxisModel, GimbalModel
+from vision.transforms import exp_so3, make_T
+
+
+def camera(f_px: float = 2727.0, dist=(-0.08, 0.06, 3e-4, -2e-4, 0.0)) -> CameraModel:
+    K = np.array([[f_px, 0, 812.0], [0, f_px * 1.0005, 619.0], [0, 0, 1]])
+    return CameraModel(K, np.array(dist, float), (1626, 1236))
+
+
+def true_gimbal(*, sign=(1, -1), zero=(4096 * 3 // 2 + 137, 4096 * 3 // 2 - 211), servo_ids=(1, 2),
+                T_world_gimbal=None) -> GimbalModel:
+    """A gimbal with the imperfections step 2 must find (base frame: z up along the nominal pan axis)."""
+    w_p = exp_so3(np.radians([0.3, -0.2, 0])) @ [0, 0, 1.0]
+    w_t = exp_so3(np.radians([0, 0.25, 0.4])) @ [1.0, 0, 0]  # not perpendicular to pan
+    q_p = np.array([0.002, -0.0015, 0.0])
+    q_t = np.array([0.0, 0.004, 0.065])  # 4 mm off the pan axis: axes do not intersect
+    # camera 30 mm in front of and 25 mm above the tilt axis, looking along base +y
+    R = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])  # columns: cam x, y, z in base
+    M = make_T(exp_so3(np.radians([0.5, -0.3, 0.2])) @ R, [0.003, 0.034, 0.09])
+    pan = AxisModel(servo_ids[0], w_p, q_p, zero[0], sign[0], 3.0)
+    tilt = AxisModel(servo_ids[1], w_t, q_t, zero[1], sign[1], 3.0)
+    return GimbalModel("cam", pan, tilt, M, np.eye(4) if T_world_gimbal is None else T_world_gimbal)
+
+
+def big_pattern(cols: int = 12, rows: int = 8, pitch_m: float = 0.17, marker_m: float = 0.12, first_id: int = 0):
+    """A flat grid of square markers (OpenCV corner order TL, TR, BR, BL in the x-y plane)."""
+    corners = {}
+    k = first_id
+    for r in range(rows):
+        for c in range(cols):
+            x0, y0 = c * pitch_m, r * pitch_m
+            corners[k] = np.array([[x0, y0, 0], [x0 + marker_m, y0, 0], [x0 + marker_m, y0 + marker_m, 0],
+                                   [x0, y0 + marker_m, 0]], float)
+            k += 1
+    return PatternGeometry("large", corners)
+
+
+def pattern_in_front(model: GimbalModel, distance_m: float = 2.6) -> np.ndarray:
+    """T_gimbal_pattern: the pattern centred on the home optical axis, facing the camera."""
+    geo_w, geo_h = 12 * 0.17, 8 * 0.17
+    M = model.M_gimbal_cam
+    T_cam_pat = make_T(np.eye(3), [-geo_w / 2, -geo_h / 2, distance_m])
+    return M @ T_cam_pat
+
+
+def observe(cam: CameraModel, T_cam_obj: np.ndarray, geo: PatternGeometry, noise_px: float, rng,
+            margin_px: float = 5.0):
+    ids, corners = [], []
+    for i, c in geo.corners_m.items():
+        p = c @ T_cam_obj[:3, :3].T + T_cam_obj[:3, 3]
+        if np.any(p[:, 2] <= 0):
+            continue
+        uv = cam.project(p)
+        if not np.all(cam.in_image(uv, margin_px)):
+            continue
+        ids.append(i)
+        corners.append(uv + rng.normal(0, noise_px, uv.shape))
+    return np.array(ids, int), np.array(corners).reshape(-1, 4, 2)
+
+
+def axis_views(cam: CameraModel, model: GimbalModel, geo: PatternGeometry, T_gimbal_pat: np.ndarray, *,
+               pan_deg=(-14, 14), tilt_deg=(-10, 10), n_stops: int = 15, noise_px: float = 0.2,
+               backlash_rad=(0.0, 0.0), both_directions: bool = True, rng=None, grid: int = 3):
+    """Pan sweep (tilt at home), tilt sweep (pan at home), both directions, and a few grid poses."""
+    rng = np.random.default_rng(0) if rng is None else rng
+    views = []
+
+    def shoot(pan_rad, tilt_rad, sweep, approach):
+        pt = int(model.pan.rad_to_ticks(pan_rad))
+        tt = int(model.tilt.rad_to_ticks(tilt_rad))
+        th_p = model.pan.ticks_to_rad(pt) - approach[0] * backlash_rad[0] / 2
+        th_t = model.tilt.ticks_to_rad(tt) - approach[1] * backlash_rad[1] / 2
+        T_cam_pat = np.linalg.inv(model.T_gimbal_cam(th_p, th_t)) @ T_gimbal_pat
+        ids, corners = observe(cam, T_cam_pat, geo, noise_px, rng)
+        views.append(PatternView(pt, tt, ids, corners, sweep, geo.name, approach))
+
+    dirs = (1, -1) if both_directions else (1,)
+    for d in dirs:
+        for a in np.radians(np.linspace(*pan_deg, n_stops))[:: d]:
+            shoot(a, 0.0, "pan", (d, 1))
+        for a in np.radians(np.linspace(*tilt_deg, n_stops))[:: d]:
+            shoot(0.0, a, "tilt", (1, d))
+    if grid:
+        for a in np.radians(np.linspace(pan_deg[0] * 0.6, pan_deg[1] * 0.6, grid)):
+            for b in np.radians(np.linspace(tilt_deg[0] * 0.6, tilt_deg[1] * 0.6, grid)):
+                shoot(a, b, "grid", (1, 1))
+    return views
