@@ -1,0 +1,326 @@
+"""Per-stereo-frame estimation: triangulated markers, the tip-board pose, the crane-tip point,
+the boom configuration, and the regions of interest predicted for the next detection.
+
+Pure computation on the tracker's data (no threads, no I/O); the loop (tracker/loop.py) calls
+these with the detections of a frame pair and the camera poses interpolated from the encoders.
+
+Frames: ``world`` (calibration cross), ``cam*`` (OpenCV), ``board`` (the tip board's own frame,
+in which the rig file gives its marker corners and ``tip_point_m``), ``crane`` (z = slewing
+axis, x = the boom at slew 0). Units: m, rad, px.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from vision.camera import CameraModel
+from vision.transforms import apply_T, invert_T
+
+
+# ---------------------------------------------------------------------------- markers
+@dataclass(frozen=True)
+class MarkerTriangulation:
+    """Markers seen by both cameras, triangulated corner by corner.
+
+    Attributes
+    ----------
+    ids : (M,) marker ids, ascending.
+    corners_world_m : (M, 4, 3) corner positions in the world frame [m], OpenCV corner order.
+    ray_gap_m : (M, 4) per corner: the sum of the distances of the point from the two
+        back-projected rays [m] (for the midpoint method exactly the length of the common
+        perpendicular of the rays, seed 002 eq. 5).
+    reproj_err_px : (M, 4) per corner: the larger reprojection error of the two views [px].
+    """
+
+    ids: np.ndarray
+    corners_world_m: np.ndarray
+    ray_gap_m: np.ndarray
+    reproj_err_px: np.ndarray
+
+    @classmethod
+    def empty(cls) -> MarkerTriangulation:
+        return cls(np.zeros(0, np.int64), np.zeros((0, 4, 3)), np.zeros((0, 4)), np.zeros((0, 4)))
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+
+def common_markers(
+    ids_a: np.ndarray, corners_a_px: np.ndarray, ids_b: np.ndarray, corners_b_px: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Markers detected in both views: (ids (M,), corners_a (M, 4, 2), corners_b (M, 4, 2)).
+
+    A marker id detected twice in one view (a mis-decoding) is ambiguous and is left out.
+    """
+    ids_a = np.asarray(ids_a, dtype=np.int64).ravel()
+    ids_b = np.asarray(ids_b, dtype=np.int64).ravel()
+    ua, ca = np.unique(ids_a, return_counts=True)
+    ub, cb = np.unique(ids_b, return_counts=True)
+    ids = np.intersect1d(ua[ca == 1], ub[cb == 1])
+    ia = np.array([np.flatnonzero(ids_a == i)[0] for i in ids], dtype=np.int64)
+    ib = np.array([np.flatnonzero(ids_b == i)[0] for i in ids], dtype=np.int64)
+    ca_px = np.asarray(corners_a_px, dtype=float).reshape(-1, 4, 2)
+    cb_px = np.asarray(corners_b_px, dtype=float).reshape(-1, 4, 2)
+    return ids, ca_px[ia] if len(ids) else np.zeros((0, 4, 2)), cb_px[ib] if len(ids) else np.zeros((0, 4, 2))
+
+
+def _ray_distance_m(camera: CameraModel, T_world_cam: np.ndarray, uv_px: np.ndarray, p_world_m: np.ndarray) -> np.ndarray:
+    """Distance (N,) of points (N, 3) from the back-projected rays of pixels (N, 2) [m]."""
+    d = camera.unproject(uv_px) @ T_world_cam[:3, :3].T
+    r = p_world_m - T_world_cam[:3, 3]
+    return np.linalg.norm(np.cross(r, d), axis=-1)
+
+
+def triangulate_markers(
+    cameras: list[CameraModel],
+    T_world_cams: list[np.ndarray],
+    detections: list[tuple[np.ndarray, np.ndarray]],
+    method: str = "midpoint",
+) -> MarkerTriangulation:
+    """Triangulate every corner of every marker seen in both views.
+
+    Parameters
+    ----------
+    cameras : the two camera models.
+    T_world_cams : their (4, 4) poses at the frames' exposure times.
+    detections : per view (ids (K,), corners_px (K, 4, 2)) in full-image OpenCV pixels.
+    method : "midpoint" (seed 002 eq. 5-6) or "optimal" (Lindstrom), or any method of
+        :func:`vision.triangulation.triangulate_pixels`.
+    """
+    from vision.triangulation import triangulate_pixels
+
+    if len(cameras) != 2 or len(T_world_cams) != 2 or len(detections) != 2:
+        raise ValueError("triangulate_markers works on exactly two views")
+    ids, ca, cb = common_markers(*detections[0], *detections[1])
+    if not len(ids):
+        return MarkerTriangulation.empty()
+    uv_a, uv_b = ca.reshape(-1, 2), cb.reshape(-1, 2)
+    tri = triangulate_pixels(list(cameras), list(T_world_cams), [uv_a, uv_b], method=method)
+    p = tri.p_world_m
+    if tri.residual_kind == "ray_gap_m":
+        gap = tri.residual
+    else:
+        with np.errstate(invalid="ignore"):
+            gap = _ray_distance_m(cameras[0], T_world_cams[0], uv_a, p) + _ray_distance_m(
+                cameras[1], T_world_cams[1], uv_b, p
+            )
+    M = len(ids)
+    ok = np.all(np.isfinite(p.reshape(M, 4, 3)), axis=(1, 2))
+    return MarkerTriangulation(
+        ids=ids[ok],
+        corners_world_m=p.reshape(M, 4, 3)[ok],
+        ray_gap_m=np.asarray(gap, float).reshape(M, 4)[ok],
+        reproj_err_px=np.asarray(tri.reproj_err_px, float).reshape(M, 4)[ok],
+    )
+
+
+# ---------------------------------------------------------------------------- tip board
+@dataclass(frozen=True)
+class BoardModel:
+    """The geometry of a coded-marker board in its own frame (from the rig file).
+
+    Attributes
+    ----------
+    ids : (K,) marker ids on the board.
+    corners_board_m : (K, 4, 3) their corners in the board frame [m], OpenCV order.
+    tip_point_m : (3,) the crane-tip point in the board frame [m].
+    tracked_id : the id of the tracked marker (the seed's "lowest marker on the board").
+    """
+
+    ids: np.ndarray
+    corners_board_m: np.ndarray
+    tip_point_m: np.ndarray
+    tracked_id: int
+
+    @classmethod
+    def from_board(cls, board) -> BoardModel:
+        """From a :class:`vision.boards.MarkerBoard` (``all_corners()``, ``tip_point_m``).
+
+        The tracked marker is the board's ``tracked_id`` if it has one, else the lowest marker
+        (largest mean y in the board frame: texture rows run downwards).
+        """
+        ids, corners = board.all_corners()
+        ids = np.asarray(ids, dtype=np.int64)
+        corners = np.asarray(corners, dtype=float).reshape(-1, 4, 3)
+        tracked = getattr(board, "tracked_id", None)
+        if tracked is None:
+            tracked = int(ids[np.argmax(corners[:, :, 1].mean(axis=1))])
+        return cls(ids=ids, corners_board_m=corners, tip_point_m=np.asarray(board.tip_point_m, float).reshape(3),
+                   tracked_id=int(tracked))
+
+    def corners_of(self, ids: np.ndarray) -> np.ndarray:
+        idx = {int(i): k for k, i in enumerate(self.ids)}
+        return self.corners_board_m[[idx[int(i)] for i in ids]]
+
+    @property
+    def centre_m(self) -> np.ndarray:
+        return self.corners_board_m.reshape(-1, 3).mean(axis=0)
+
+
+@dataclass(frozen=True)
+class BoardPose:
+    """Rigid fit of a board's triangulated corners to its model.
+
+    Attributes
+    ----------
+    T_world_board : (4, 4) board pose in the world.
+    tip_world_m : (3,) ``T_world_board @ tip_point_m`` [m].
+    ids : (K,) markers used in the fit (after outlier rejection).
+    rms_m : RMS distance of the used corners from the fitted model [m].
+    rejected_ids : markers left out as outliers.
+    """
+
+    T_world_board: np.ndarray
+    tip_world_m: np.ndarray
+    ids: np.ndarray
+    rms_m: float
+    rejected_ids: np.ndarray
+
+
+def _rigid_fit(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    from vision.fit import rigid_transform
+
+    return rigid_transform(A, B).T  # T_world_board: B (world) ~ T A (board)
+
+
+def fit_board(
+    board: BoardModel,
+    markers: MarkerTriangulation,
+    *,
+    min_markers: int = 1,
+    outlier_m: float = 0.01,
+) -> BoardPose | None:
+    """Tip-board pose from all of its triangulated corners (Kabsch), with outlier rejection.
+
+    A single marker already fixes the pose (4 non-collinear corners); more markers spread over
+    the board make the rotation, and so the tip point away from the markers, far more precise.
+    Markers whose corners miss the fitted model by more than ``outlier_m`` (a mis-detection, a
+    corner refined onto the wrong edge) are dropped one at a time, worst first, and the fit is
+    repeated.
+
+    Returns None when fewer than ``min_markers`` markers of the board were triangulated.
+    """
+    on_board = np.isin(markers.ids, board.ids)
+    ids = markers.ids[on_board]
+    if len(ids) < max(1, min_markers):
+        return None
+    world = markers.corners_world_m[on_board]
+    model = board.corners_of(ids)
+    keep = np.ones(len(ids), dtype=bool)
+    rejected: list[int] = []
+    while True:
+        A = model[keep].reshape(-1, 3)
+        B = world[keep].reshape(-1, 3)
+        T = _rigid_fit(A, B)
+        res = np.linalg.norm(apply_T(T, model.reshape(-1, 3)) - world.reshape(-1, 3), axis=-1).reshape(-1, 4)
+        worst_per_marker = res.max(axis=1)
+        worst_per_marker[~keep] = -1.0
+        k = int(np.argmax(worst_per_marker))
+        if worst_per_marker[k] <= outlier_m or keep.sum() <= max(1, min_markers):
+            break
+        keep[k] = False
+        rejected.append(int(ids[k]))
+    rms = float(np.sqrt(np.mean(res[keep] ** 2)))
+    return BoardPose(
+        T_world_board=T,
+        tip_world_m=apply_T(T, board.tip_point_m),
+        ids=ids[keep],
+        rms_m=rms,
+        rejected_ids=np.array(rejected, dtype=np.int64),
+    )
+
+
+# ---------------------------------------------------------------------------- crane
+@dataclass(frozen=True)
+class CraneArm:
+    """The crane's boom as the tracker models it (from the crane's data sheet / the rig file).
+
+    ``radius(b) = pivot_radius_m + L cos(b - arm_angle_offset_rad)``,
+    ``height(b) = pivot_height_m + L sin(b - arm_angle_offset_rad)``: one rigid arm from the lift
+    pivot to the tip, in the vertical plane through the slewing axis (crane frame).
+    """
+
+    pivot_radius_m: float
+    pivot_height_m: float
+    arm_angle_offset_rad: float
+
+
+def boom_configuration(
+    tip_world_m: np.ndarray, T_world_crane: np.ndarray, arm: CraneArm | None = None
+) -> dict[str, float]:
+    """Slew and boom angles from the tip position.
+
+    Returns ``{"slew_rad", "boom_rad", "radius_m", "height_m"}``: slew = atan2(y, x) of the tip in
+    the crane frame (0 = crane +x), radius = distance from the slewing axis, height = crane z;
+    boom = the lift angle of the arm about its pivot (NaN without an arm model).
+    """
+    p = apply_T(invert_T(np.asarray(T_world_crane, float)), np.asarray(tip_world_m, float).reshape(3))
+    radius = float(math.hypot(p[0], p[1]))
+    slew = float(math.atan2(p[1], p[0]))
+    boom = float("nan")
+    if arm is not None:
+        boom = float(math.atan2(p[2] - arm.pivot_height_m, radius - arm.pivot_radius_m) + arm.arm_angle_offset_rad)
+    return {"slew_rad": slew, "boom_rad": boom, "radius_m": radius, "height_m": float(p[2])}
+
+
+# ---------------------------------------------------------------------------- regions of interest
+def predict_roi(
+    camera: CameraModel,
+    T_world_cam: np.ndarray,
+    points_world_m: np.ndarray,
+    *,
+    margin_px: float = 40.0,
+    sigma_m: float = 0.0,
+    min_size_px: int = 64,
+) -> tuple[int, int, int, int] | None:
+    """Region of interest (x, y, w, h) that contains the projections of ``points_world_m``.
+
+    The box around the projected points grows by ``margin_px`` plus three times ``sigma_m``
+    (the predicted position uncertainty) converted to pixels at the points' depth, and is
+    clipped to the image. Returns None (search the full frame) when a point is behind the
+    camera or the box misses the image, or when the box covers most of the image anyway.
+    """
+    p = np.asarray(points_world_m, dtype=float).reshape(-1, 3)
+    T_cam_world = invert_T(T_world_cam)
+    p_cam = apply_T(T_cam_world, p)
+    if np.any(p_cam[:, 2] <= 0.05):
+        return None
+    uv = camera.project(p_cam)
+    if not np.all(np.isfinite(uv)):
+        return None
+    z = float(p_cam[:, 2].min())
+    m = margin_px + 3.0 * sigma_m * max(camera.fx, camera.fy) / z
+    w_img, h_img = camera.image_size
+    x0, y0 = uv.min(axis=0) - m
+    x1, y1 = uv.max(axis=0) + m
+    # enforce a minimum size around the centre
+    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+    half_w = max((x1 - x0) / 2, min_size_px / 2)
+    half_h = max((y1 - y0) / 2, min_size_px / 2)
+    x0, x1, y0, y1 = cx - half_w, cx + half_w, cy - half_h, cy + half_h
+    xi0, yi0 = max(0, int(math.floor(x0))), max(0, int(math.floor(y0)))
+    xi1, yi1 = min(w_img, int(math.ceil(x1)) + 1), min(h_img, int(math.ceil(y1)) + 1)
+    if xi1 - xi0 < 16 or yi1 - yi0 < 16:
+        return None
+    if (xi1 - xi0) * (yi1 - yi0) > 0.6 * w_img * h_img:
+        return None
+    return (xi0, yi0, xi1 - xi0, yi1 - yi0)
+
+
+def project_point(camera: CameraModel, T_world_cam: np.ndarray, p_world_m: np.ndarray) -> np.ndarray:
+    """Pixel (2,) of one world point; NaN if behind the camera."""
+    return camera.project_world(invert_T(T_world_cam), np.asarray(p_world_m, float).reshape(1, 3))[0]
+
+
+def dead_band_error(uv_px: np.ndarray, set_point_px: tuple[float, float], dead_band_px: tuple[float, float]) -> np.ndarray:
+    """Image error outside a dead band: the target may sit anywhere within ±dead_band of the
+    set point without the gimbal moving (the seed: it need not be centred).
+
+    Continuous: ``sign(e) · max(|e| − band, 0)`` per axis, so leaving the band gives no kick.
+    """
+    e = np.asarray(uv_px, float).reshape(2) - np.asarray(set_point_px, float)
+    band = np.asarray(dead_band_px, float)
+    return np.sign(e) * np.maximum(np.abs(e) - band, 0.0)
