@@ -36,12 +36,19 @@ class EncoderHistory:
     always one contiguous slice and ``np.searchsorted`` needs no copy.
     """
 
-    def __init__(self, gimbals: list[str], capacity: int = 2048, max_extrapolation_ns: int = 30_000_000):
+    def __init__(
+        self,
+        gimbals: list[str],
+        capacity: int = 2048,
+        max_extrapolation_ns: int = 30_000_000,
+        max_gap_ns: int = 100_000_000,
+    ):
         if capacity < 2:
             raise ValueError(f"capacity must be >= 2, got {capacity}")
         self.gimbals = list(gimbals)
         self.capacity = int(capacity)
         self.max_extrapolation_ns = int(max_extrapolation_ns)
+        self.max_gap_ns = int(max_gap_ns)
         self._t = np.zeros(2 * capacity, dtype=np.int64)
         self._a = np.zeros((2 * capacity, len(self.gimbals), 2), dtype=float)
         self._head = 0  # next write index in [0, capacity)
@@ -86,7 +93,8 @@ class EncoderHistory:
         """Joint angles of every gimbal at time ``t_ns`` [ns] (linear interpolation).
 
         Returns None when ``t_ns`` is older than the history, or newer than the newest sample by
-        more than ``max_extrapolation_ns``, or the history has fewer than two samples.
+        more than ``max_extrapolation_ns``, or falls in a gap longer than ``max_gap_ns``, or the
+        history has fewer than two samples.
         """
         with self._lock:
             if self._n < 2:
@@ -102,6 +110,8 @@ class EncoderHistory:
                     return None
                 k = self._n - 1
             t0, t1 = int(t[k - 1]), int(t[k])
+            if t1 - t0 > self.max_gap_ns:
+                return None
             s = (t_ns - t0) / (t1 - t0)
             ang = a[k - 1] + s * (a[k] - a[k - 1])
         return {g: (float(ang[j, 0]), float(ang[j, 1])) for j, g in enumerate(self.gimbals)}

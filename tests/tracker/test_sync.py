@@ -72,6 +72,16 @@ def test_out_of_range_and_extrapolation():
     assert h.max_gap_ns() == 4_000_000
 
 
+def test_no_interpolation_across_a_gap():
+    h = EncoderHistory(["g0", "g1"], capacity=64, max_gap_ns=50_000_000)
+    _fill(h, [10**9, 10**9 + 4_000_000], lambda t: (0.0, 0.0))
+    _fill(h, [3 * 10**9, 3 * 10**9 + 4_000_000], lambda t: (1.0, 0.0))  # servo silent for 2 s
+    assert h.angles_at(2 * 10**9) is None
+    assert h.angles_at(10**9 + 2_000_000)["g0"][0] == 0.0
+    assert h.angles_at(3 * 10**9 + 2_000_000)["g0"][0] == 1.0
+    assert h.max_gap_ns() == 2 * 10**9 - 4_000_000
+
+
 def test_out_of_order_samples_are_ignored():
     h = EncoderHistory(["g0", "g1"], capacity=8)
     h.append(_sample(100, 1.0, 0.0))
