@@ -1,0 +1,111 @@
+"""Calibration step 4: the crane frame from two rotations of the tracked tip marker.
+
+The calibrated stereo rig triangulates the tip marker while the crane slews (rotation about
+its vertical slewing axis) and while the boom lifts (rotation about the horizontal lift axis).
+A 3D circle is fitted to each trajectory (:func:`vision.fit.fit_circle_3d`, robust):
+
+- crane z = the slewing circle's normal, oriented up (the world z of the cross is up);
+- crane y = the lift circle's normal made perpendicular to z; the lift is recorded at the
+  crane's slew home, so crane x = y × z is the boom's horizontal direction at slew 0 (the
+  sign of y is chosen so that x points from the slewing axis towards the boom);
+- origin: on the slewing axis, either where it meets the floor plane ``z_world = floor_z_m``
+  (``origin="floor"``, the rig-file convention) or at the foot of the perpendicular from the
+  lift circle's centre (``origin="pivot"``, the seed's Fig. 9 construction).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from vision.camera import CameraModel
+from vision.errors import EstimationError
+from vision.fit import Circle3D, fit_circle_3d
+from vision.gimbal import GimbalModel
+from vision.transforms import make_T
+from vision.triangulation import triangulate_rays
+
+
+@dataclass(frozen=True)
+class StereoTipObservation:
+    """The tip marker centre seen by both cameras at (nearly) the same time, with encoder readings."""
+
+    uv0_px: np.ndarray  # (2,)
+    uv1_px: np.ndarray  # (2,)
+    ticks0: tuple[float, float]  # gimbal 0 pan, tilt
+    ticks1: tuple[float, float]
+    t_ns: int = 0
+
+
+@dataclass
+class CraneResult:
+    T_world_crane: np.ndarray
+    slew_circle: Circle3D
+    lift_circle: Circle3D
+    slew_points_m: np.ndarray
+    lift_points_m: np.ndarray
+    axes_angle_deg: float  # angle between the two circle normals (90 for a perfect crane)
+    lift_axis_offset_m: float  # distance between the lift axis and the slewing axis
+
+
+def triangulate_tip(cams: list[CameraModel], gimbals: list[GimbalModel],
+                    obs: list[StereoTipObservation]) -> tuple[np.ndarray, np.ndarray]:
+    """World points (N, 3) and ray-miss RMS (N,) [m] of stereo tip observations (midpoint)."""
+    if not obs:
+        return np.zeros((0, 3)), np.zeros(0)
+    centres, dirs = [], []
+    for c, (cam, g) in enumerate(zip(cams, gimbals, strict=True)):
+        uv = np.array([o.uv0_px if c == 0 else o.uv1_px for o in obs], float)
+        tk = np.array([o.ticks0 if c == 0 else o.ticks1 for o in obs], float)
+        th_p, th_t = g.angles_from_ticks(tk[:, 0], tk[:, 1])
+        T = g.T_world_cam(th_p, th_t)
+        rays = cam.unproject(uv)
+        dirs.append(np.einsum("nij,nj->ni", T[:, :3, :3], rays))
+        centres.append(T[:, :3, 3])
+    return triangulate_rays(np.stack(centres), np.stack(dirs))
+
+
+def estimate_crane_frame(slew_points_m: np.ndarray, lift_points_m: np.ndarray, *, origin: str = "floor",
+                         floor_z_m: float = 0.0, up=(0.0, 0.0, 1.0), min_arc_deg: float = 20.0) -> CraneResult:
+    """T_world_crane from the two tip trajectories (world frame, (N, 3) each) (step 4)."""
+    slew_points_m = np.asarray(slew_points_m, float)
+    lift_points_m = np.asarray(lift_points_m, float)
+    for name, p in (("slewing", slew_points_m), ("boom lift", lift_points_m)):
+        p = p[np.all(np.isfinite(p), 1)]
+        if len(p) < 10:
+            raise EstimationError(f"crane {name} rotation: only {len(p)} triangulated tip points; need >= 10")
+    slew_points_m = slew_points_m[np.all(np.isfinite(slew_points_m), 1)]
+    lift_points_m = lift_points_m[np.all(np.isfinite(lift_points_m), 1)]
+    cs = fit_circle_3d(slew_points_m, robust="soft_l1")
+    cl = fit_circle_3d(lift_points_m, robust="soft_l1")
+    for name, c, p in (("slewing", cs, slew_points_m), ("boom lift", cl, lift_points_m)):
+        v = p - c.center
+        u = v / np.linalg.norm(v, axis=1, keepdims=True)
+        # angular extent: the largest angle between any trajectory point and the mean direction
+        mean = u.mean(0)
+        mean /= np.linalg.norm(mean)
+        arc = 2 * np.degrees(np.max(np.arccos(np.clip(u @ mean, -1, 1))))
+        if arc < min_arc_deg:
+            raise EstimationError(f"crane {name} rotation covers only {arc:.1f} deg of arc; need >= {min_arc_deg:g} deg")
+    z = cs.normal * (1 if cs.normal @ np.asarray(up) >= 0 else -1)
+    y = cl.normal - z * (z @ cl.normal)
+    y /= np.linalg.norm(y)
+    x = np.cross(y, z)
+    # boom direction: from the slewing axis towards the lift trajectory
+    rad = lift_points_m.mean(0) - cs.center
+    if rad @ x < 0:
+        x, y = -x, -y
+    if origin == "floor":
+        if abs(z[2]) < 1e-6:
+            raise EstimationError("crane slewing axis is horizontal: cannot intersect it with the floor plane")
+        s = (floor_z_m - cs.center[2]) / z[2]
+        o = cs.center + s * z
+    elif origin == "pivot":
+        o = cs.center + z * (z @ (cl.center - cs.center))
+    else:
+        raise ValueError(f"origin must be 'floor' or 'pivot', got {origin!r}")
+    d = cl.center - cs.center
+    off = float(np.linalg.norm(d - z * (z @ d)))
+    ang = float(np.degrees(np.arccos(np.clip(abs(cs.normal @ cl.normal), 0, 1))))
+    return CraneResult(make_T(np.stack([x, y, z], 1), o), cs, cl, slew_points_m, lift_points_m, ang, off)
