@@ -129,7 +129,7 @@ class EncoderHistory:
                 return 0.0
             return (n - 1) / ((t[-1] - t[k]) * 1e-9)
 
-    def max_gap_ns(self) -> int:
+    def largest_gap_ns(self) -> int:
         """Largest interval between consecutive samples in the history [ns]."""
         with self._lock:
             if self._n < 2:

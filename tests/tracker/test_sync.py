@@ -69,7 +69,7 @@ def test_out_of_range_and_extrapolation():
     assert h.angles_at(t_new + 5_000_000)["g0"][0] == pytest.approx(1e-9 * (t_new + 5_000_000))
     assert h.angles_at(t_new + 10_000_001) is None
     assert h.rate_hz() == pytest.approx(250.0)
-    assert h.max_gap_ns() == 4_000_000
+    assert h.largest_gap_ns() == 4_000_000
 
 
 def test_no_interpolation_across_a_gap():
@@ -79,7 +79,7 @@ def test_no_interpolation_across_a_gap():
     assert h.angles_at(2 * 10**9) is None
     assert h.angles_at(10**9 + 2_000_000)["g0"][0] == 0.0
     assert h.angles_at(3 * 10**9 + 2_000_000)["g0"][0] == 1.0
-    assert h.max_gap_ns() == 2 * 10**9 - 4_000_000
+    assert h.largest_gap_ns() == 2 * 10**9 - 4_000_000
 
 
 def test_out_of_order_samples_are_ignored():
