@@ -96,3 +96,71 @@ def axis_views(cam: CameraModel, model: GimbalModel, geo: PatternGeometry, T_gim
             for b in np.radians(np.linspace(tilt_deg[0] * 0.6, tilt_deg[1] * 0.6, grid)):
                 shoot(a, b, "grid", (1, 1))
     return views
+
+
+def cross_geometry(arm_m: float = 1.0, marker_m: float = 0.1, first_id: int = 200) -> PatternGeometry:
+    """A 3D cross: markers along three perpendicular arms on vertical and horizontal faces (world frame)."""
+    corners = {}
+    k = first_id
+    s = marker_m / 2
+    for d in np.linspace(-arm_m, arm_m, 9):
+        # horizontal arm along x, markers on the face towards -y (vertical plane y = 0)
+        corners[k] = np.array([[d - s, 0, 0.3 + s], [d + s, 0, 0.3 + s], [d + s, 0, 0.3 - s], [d - s, 0, 0.3 - s]])
+        k += 1
+        # arm along y on the floor plane z = 0
+        corners[k] = np.array([[-s, d + s, 0], [s, d + s, 0], [s, d - s, 0], [-s, d - s, 0]])
+        k += 1
+        # vertical arm: plane x = 0.2, markers up the z direction
+        z = 0.3 + 0.5 * (d + arm_m)
+        corners[k] = np.array([[0.2, -s, z + s], [0.2, s, z + s], [0.2, s, z - s], [0.2, -s, z - s]])
+        k += 1
+    return PatternGeometry("cross", corners)
+
+
+def gimbal_in_world(position, yaw_deg: float, **kw) -> GimbalModel:
+    """True gimbal placed in the world, base z up, base y towards the world origin (roughly)."""
+    from vision.transforms import exp_so3 as _e
+
+    R = _e(np.radians([0.3, -0.2, 0])) @ _e([0, 0, np.radians(yaw_deg)])
+    return true_gimbal(T_world_gimbal=make_T(R, position), **kw)
+
+
+def aim_ticks(model: GimbalModel, p_world) -> tuple[int, int]:
+    """Encoder readings that point the camera roughly at a world point (small-angle inverse)."""
+    from scipy.optimize import least_squares
+
+    def f(th):
+        T = model.T_world_cam(th[0], th[1])
+        pc = np.linalg.inv(T) @ np.append(p_world, 1.0)
+        return pc[:2] / pc[2]
+
+    th = least_squares(f, [0.0, 0.0]).x
+    return int(model.pan.rad_to_ticks(th[0])), int(model.tilt.rad_to_ticks(th[1]))
+
+
+def cross_views(cam, model, geo, targets, noise_px=0.2, rng=None):
+    from calibration.extrinsics import CrossView
+
+    rng = np.random.default_rng(0) if rng is None else rng
+    views = []
+    for p in targets:
+        tp, tt = aim_ticks(model, np.asarray(p, float))
+        th = model.angles_from_ticks(tp, tt)
+        T_cam_world = np.linalg.inv(model.T_world_cam(*th))
+        ids, corners = observe(cam, T_cam_world, geo, noise_px, rng)
+        views.append(CrossView(tp, tt, ids, corners))
+    return views
+
+
+def crane_points(T_world_crane, *, n=60, noise_m=0.001, rng=None, boom_deg=77.0, pivot_r=-0.2402,
+                 pivot_h=2.6, arm=4.0721, off_deg=77.146):
+    rng = np.random.default_rng(0) if rng is None else rng
+    b = np.radians(boom_deg)
+    r = pivot_r + arm * np.cos(b - np.radians(off_deg))
+    h = pivot_h + arm * np.sin(b - np.radians(off_deg))
+    s = np.radians(np.linspace(-60, 60, n))
+    slew = np.stack([r * np.cos(s), r * np.sin(s), np.full(n, h)], 1)
+    bb = np.radians(np.linspace(45, 125, n)) - np.radians(off_deg)
+    lift = np.stack([pivot_r + arm * np.cos(bb), np.zeros(n), pivot_h + arm * np.sin(bb)], 1)
+    tr = lambda p: p @ T_world_crane[:3, :3].T + T_world_crane[:3, 3]  # noqa: E731
+    return tr(slew) + rng.normal(0, noise_m, slew.shape), tr(lift) + rng.normal(0, noise_m, lift.shape)
