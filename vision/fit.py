@@ -105,11 +105,11 @@ def _algebraic_circle(xy: np.ndarray, method: str) -> tuple[np.ndarray, float]:
     # Chernov's HyperSVD/PrattSVD: with Y = V S Vᵀ (the square root of Zᵀ Z), the solution is
     # Y⁻¹ times the eigenvector of Y N⁻¹ Y with the smallest positive eigenvalue.
     Y = Vt.T @ np.diag(s) @ Vt
-    w, E = np.linalg.eigh(Y @ Ninv @ Y)  # symmetric: eigh is exact and sorted
-    pos = np.flatnonzero(w > 0)
-    if len(pos) == 0:
-        raise EstimationError(f"circle fit ({method}): no positive eigenvalue; degenerate point set")
-    A = np.linalg.solve(Y, E[:, pos[0]])
+    # Y N⁻¹ Y has the inertia of N (three positive, one negative eigenvalue), so the smallest
+    # non-negative eigenvalue is always the second one in ascending order. Selecting it by
+    # index rather than by sign stays right when rounding makes a ~0 eigenvalue negative.
+    _, E = np.linalg.eigh(Y @ Ninv @ Y)  # symmetric, ascending
+    A = np.linalg.solve(Y, E[:, 1])
     return _circle_from_algebraic(A, centroid, scale)
 
 
@@ -313,6 +313,20 @@ def fit_sphere(p: np.ndarray, geometric: bool = True) -> Sphere:
 
 
 # ============================================================================ RANSAC
+def _robust_scale(r: np.ndarray, dof: int) -> float:
+    """Threshold 2.5 σ for residual norms r = |e| of isotropic Gaussian e in ``dof`` dimensions.
+
+    σ is estimated from the median of r: the median of a chi distribution with k dof is about
+    ``σ √(k (1 - 2/(9k))³)`` (Wilson-Hilferty), i.e. 0.674 σ for k = 1 (the 1.4826 MAD factor).
+    The threshold is the upper 99.4 % quantile of that chi distribution (z = 2.5 in the
+    Wilson-Hilferty approximation): 2.7 σ for k = 1, 3.5 σ for k = 3.
+    """
+    med_factor = np.sqrt(dof * (1 - 2 / (9 * dof)) ** 3)
+    sigma = np.median(np.abs(r)) / med_factor
+    q = np.sqrt(dof * (1 - 2 / (9 * dof) + 2.5 * np.sqrt(2 / (9 * dof))) ** 3)
+    return float(max(q * sigma, 1e-12))
+
+
 @dataclass(frozen=True)
 class RansacResult:
     """Outcome of :func:`ransac`.
@@ -341,6 +355,7 @@ def ransac(
     max_trials: int = 1000,
     confidence: float = 0.999,
     rng: np.random.Generator | int | None = 0,
+    residual_dof: int = 1,
 ) -> RansacResult:
     """Generic RANSAC (or LMedS when no threshold is given) with a final refit on the inliers.
 
@@ -352,11 +367,14 @@ def ransac(
     data : (N, ...) data, indexed along the first axis.
     min_samples : size of a minimal sample (3 for a circle, 3 for a rigid transform, ...).
     threshold : inlier threshold in the residual's unit. ``None``: least median of squares
-        picks the sample, and the threshold is 2.5 robust standard deviations
-        (Rousseeuw's scale ``1.4826 (1 + 5 / (N - p)) √median r²``).
+        picks the sample, and the threshold comes from the median residual (Rousseeuw's
+        small-sample factor ``1 + 5 / (N - p)`` times the chi-quantile rule of
+        ``residual_dof``-dimensional residual norms, see ``_robust_scale``).
     max_trials, confidence : stop after ``max_trials`` or when the adaptive count for the
         given confidence is reached (RANSAC only).
     rng : seed or generator (default fixed, so results are reproducible).
+    residual_dof : dimension of the error whose norm ``residual_fn`` returns (1 for signed
+        scalar residuals, 3 for 3D point distances); only used without ``threshold``.
 
     Returns
     -------
@@ -396,7 +414,7 @@ def ransac(
     r = np.abs(residual_fn(best_model, data))
     if threshold is None:
         dof = max(n - min_samples, 1)
-        threshold = 2.5 * 1.4826 * (1 + 5 / dof) * np.sqrt(np.median(r**2))
+        threshold = (1 + 5 / dof) * _robust_scale(r, residual_dof)
         threshold = max(threshold, 1e-12 * max(np.abs(np.asarray(data, float)).max(), 1.0))
     inliers = r <= threshold
     if inliers.sum() < min_samples:
@@ -510,7 +528,7 @@ def fit_circle_3d(
     robust : ``False``; ``True`` or ``"ransac"`` = RANSAC over 3-point circles (LMedS when
         ``threshold_m`` is None) and a refit on the inliers; ``"huber"`` / ``"soft_l1"`` =
         M-estimator via ``least_squares`` loss with scale ``threshold_m`` (default: 2.5 robust
-        sigma of a first fit); inliers are then the points within 3 scales.
+        sigma, re-estimated over a few passes); inliers are then the points within the scale.
     threshold_m : inlier threshold / loss scale [m].
     rng : seed for RANSAC.
 
@@ -528,14 +546,21 @@ def fit_circle_3d(
         def res_fn(m, s):
             return np.hypot(*circle_3d_components(s, *m))
 
-        rr = ransac(fit_fn, res_fn, p, 3, threshold_m, rng=rng)
+        rr = ransac(fit_fn, res_fn, p, 3, threshold_m, rng=rng, residual_dof=2)
         (center, normal, radius), inliers = rr.model, rr.inliers
     elif robust in ("huber", "soft_l1"):
-        c0 = _fit_circle_3d_ls(p, refine_3d)
-        r0 = np.hypot(*circle_3d_components(p, *c0))
-        scale = threshold_m if threshold_m is not None else max(2.5 * 1.4826 * np.median(r0), 1e-12)
-        center, normal, radius = _fit_circle_3d_ls(p, True, loss=robust, f_scale=scale)
-        inliers = np.hypot(*circle_3d_components(p, center, normal, radius)) <= 3 * scale
+        model = _fit_circle_3d_ls(p, refine_3d)
+        # Without a given scale, re-estimate it from the residuals of each pass: the first,
+        # non-robust fit is pulled by the outliers and its residual median is too large.
+        for _ in range(1 if threshold_m is not None else 4):
+            r = np.hypot(*circle_3d_components(p, *model))
+            scale = threshold_m if threshold_m is not None else _robust_scale(r, 2)
+            model = _fit_circle_3d_ls(p, True, loss=robust, f_scale=scale)
+        center, normal, radius = model
+        r = np.hypot(*circle_3d_components(p, *model))
+        if threshold_m is None:
+            scale = _robust_scale(r, 2)
+        inliers = r <= scale
     elif robust is False:
         center, normal, radius = _fit_circle_3d_ls(p, refine_3d)
         inliers = np.ones(len(p), bool)
@@ -663,8 +688,11 @@ def rigid_transform(
     elif robust == "huber":
         T = solve(A, B, w)
         r = resid(T, np.c_[A, B])
-        k = threshold_m if threshold_m is not None else max(2.5 * 1.4826 * np.median(r), 1e-12)
-        for _ in range(50):
+        k = threshold_m
+        for _ in range(100):
+            if threshold_m is None:
+                # Re-estimated each pass (IRLS with a MAD-type scale).
+                k = _robust_scale(r[w > 0], 3)
             hw = np.where(r <= k, 1.0, k / np.maximum(r, 1e-300))
             T_new = solve(A, B, w * hw)
             r = resid(T_new, np.c_[A, B])
@@ -672,7 +700,7 @@ def rigid_transform(
             T = T_new
             if done:
                 break
-        inliers = (r <= 3 * k) & (w > 0)
+        inliers = (r <= k) & (w > 0)
     elif robust == "ransac":
         AB = np.c_[A, B]
 
@@ -680,7 +708,7 @@ def rigid_transform(
             _check_rank(s[:, :3], np.ones(len(s)), "rigid_transform sample")
             return solve(s[:, :3], s[:, 3:], np.ones(len(s)))
 
-        rr = ransac(fit_fn, resid, AB[w > 0], 3, threshold_m, rng=rng)
+        rr = ransac(fit_fn, resid, AB[w > 0], 3, threshold_m, rng=rng, residual_dof=3)
         T = solve(A[w > 0][rr.inliers], B[w > 0][rr.inliers], w[w > 0][rr.inliers])
         inliers = np.zeros(len(A), bool)
         inliers[np.flatnonzero(w > 0)[rr.inliers]] = True
