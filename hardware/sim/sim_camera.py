@@ -1,0 +1,260 @@
+"""The simulated camera: renders the virtual scene at the camera's TRUE pose at mid-exposure, in its
+own thread at the frame rate, and publishes frames through the common :class:`FrameSource` queue.
+
+Timing of frame k (monotonic ns): exposure starts at ``t0 + k / rate``, lasts ``exposure_s``; the
+frame is rendered once the exposure is over (the servos' true angles over the exposure are then
+history the servo model can answer), and stamped ``t_mid + N(0, jitter)``. If rendering cannot
+keep up with the frame rate, exposure slots are skipped (``skipped`` counter) rather than letting
+the latency grow. Motion blur: the scene is rendered at ``motion_blur_samples`` poses spread over
+the exposure (the gimbal's motion and the crane's both count).
+
+Fault injection: ``drop_probability`` (frames lost after exposure, seq gaps remain visible),
+``kill()`` (the camera dies: ``stopped`` with reason).
+
+Benchmark mode: :meth:`SimCameraSource.prerender` renders N frames once; ``start()`` then replays
+them cyclically at ``replay_rate_hz`` with fresh timestamps and sequence numbers (their truth is
+not recorded: replayed frames are for throughput only).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from hardware.cameras import Frame, FrameSource, SourceStats
+from vision.camera import CameraModel
+from vision.transforms import invert_T
+
+
+@dataclass(frozen=True)
+class SimCameraSettings:
+    """Imaging settings of one simulated camera (the YAML ``camera_defaults``)."""
+
+    frame_rate_hz: float = 30.0
+    exposure_s: float = 0.004
+    timestamp_jitter_s: float = 0.0006
+    noise_sigma_dn: float = 2.5
+    blur_sigma_px: float = 0.8
+    background_dn: float = 60.0
+    motion_blur_samples: int = 3
+    queue_size: int = 2
+
+    def __post_init__(self) -> None:
+        if not self.frame_rate_hz > 0:
+            raise ValueError(f"frame_rate_hz must be positive, got {self.frame_rate_hz}")
+        if not 0 < self.exposure_s < 1.0 / self.frame_rate_hz:
+            raise ValueError(f"exposure_s must be in (0, 1/frame_rate), got {self.exposure_s}")
+        if self.motion_blur_samples < 1:
+            raise ValueError(f"motion_blur_samples must be >= 1, got {self.motion_blur_samples}")
+
+    @classmethod
+    def from_dict(cls, d: dict) -> SimCameraSettings:
+        return cls(
+            frame_rate_hz=float(d.get("frame_rate_hz", 30.0)),
+            exposure_s=float(d.get("exposure_ms", 4.0)) * 1e-3,
+            timestamp_jitter_s=float(d.get("timestamp_jitter_ms", 0.6)) * 1e-3,
+            noise_sigma_dn=float(d.get("noise_sigma_dn", 2.5)),
+            blur_sigma_px=float(d.get("blur_sigma_px", 0.8)),
+            background_dn=float(d.get("background_dn", 60.0)),
+            motion_blur_samples=int(d.get("motion_blur_samples", 3)),
+            queue_size=int(d.get("queue_size", 2)),
+        )
+
+
+def _patch_corners(target) -> np.ndarray:
+    w, h = target.size_m
+    return np.array([[0, 0, 0], [w, 0, 0], [w, h, 0], [0, h, 0]], float)
+
+
+def _visible(camera: CameraModel, target, T_cam_target: np.ndarray, margin: float = 0.15) -> bool:
+    """Cheap culling: the patch faces the camera and its outline overlaps the field of view."""
+    # the camera must be on the front (-z) side of the patch
+    cam_in_target = invert_T(T_cam_target)[:3, 3]
+    if cam_in_target[2] >= 0:
+        return False
+    p = _patch_corners(target) @ T_cam_target[:3, :3].T + T_cam_target[:3, 3]
+    front = p[:, 2] > 1e-6
+    if not front.any():
+        return False
+    if not front.all():
+        return True  # straddles the camera plane: let the renderer decide per pixel
+    xy = p[:, :2] / p[:, 2:3]
+    w, h = camera.image_size
+    Kinv = np.linalg.inv(camera.K)
+    lo = Kinv[:2, :2] @ np.array([-0.5, -0.5]) + Kinv[:2, 2]
+    hi = Kinv[:2, :2] @ np.array([w - 0.5, h - 0.5]) + Kinv[:2, 2]
+    span = hi - lo
+    lo, hi = lo - margin * span, hi + margin * span
+    return bool(np.all(xy.max(0) >= lo) and np.all(xy.min(0) <= hi))
+
+
+class SimCameraSource(FrameSource):
+    """A rendered camera.
+
+    Parameters
+    ----------
+    name : "cam0" ...
+    camera : the TRUE intrinsics (CameraModel).
+    pose_fn : t_ns -> true T_world_cam (4, 4) at that time (past times must be answerable).
+    scene_fn : (t_ns, times_ns) -> [(PlanarTarget, [T_world_target at each of times_ns])] of the
+        objects visible at t_ns (e.g. ``Scene.items_world_over``).
+    settings : frame rate, exposure, noise, blur, jitter, motion blur.
+    on_frame : called as ``on_frame(frame, t_true_ns, delivered)`` for every produced frame (truth).
+    seed : noise, jitter and drop random numbers.
+    """
+
+    def __init__(self, name: str, camera: CameraModel, pose_fn: Callable[[int], np.ndarray],
+                 scene_fn: Callable[[int], list], settings: SimCameraSettings | None = None, *,
+                 on_frame: Callable[[Frame, int, bool], None] | None = None, seed: int = 0,
+                 clock: Callable[[], int] = time.monotonic_ns, renderer=None) -> None:
+        self.settings = settings or SimCameraSettings()
+        super().__init__(name, queue_size=self.settings.queue_size)
+        self.camera = camera
+        self.pose_fn = pose_fn
+        self.scene_fn = scene_fn
+        self.on_frame = on_frame
+        self.clock = clock
+        self._rng = np.random.default_rng(seed)
+        self._renderer = renderer
+        self.drop_probability = 0.0
+        self._killed = threading.Event()
+        self._skipped = 0
+        self.render_ms: list[float] = []  # recent render times (bounded)
+        self._prerendered: list[np.ndarray] | None = None
+        self.replay_rate_hz: float | None = None
+
+    # -------------------------------------------------------------- rendering
+    @property
+    def renderer(self):
+        """One Renderer per camera, created once (it precomputes the per-pixel rays)."""
+        if self._renderer is None:
+            from vision.render import Renderer
+
+            self._renderer = Renderer(self.camera)
+        return self._renderer
+
+    def render_at(self, t_start_ns: int, rng: np.random.Generator | None = None,
+                  T_world_cam: np.ndarray | None = None) -> tuple[np.ndarray, int]:
+        """Render the exposure starting at ``t_start_ns``; returns (image, true mid-exposure ns).
+
+        ``T_world_cam`` fixes the camera pose (benchmark pre-rendering); by default the camera's
+        true pose over the exposure comes from ``pose_fn``.
+        """
+        s = self.settings
+        exp_ns = int(s.exposure_s * 1e9)
+        t_mid = t_start_ns + exp_ns // 2
+        n = s.motion_blur_samples
+        # pose samples over the exposure, then mid-exposure last (the frame's nominal pose)
+        times = [t_start_ns + int((k + 0.5) * exp_ns / n) for k in range(n)] if n > 1 else []
+        times.append(t_mid)
+        cams = [invert_T(self.pose_fn(t) if T_world_cam is None else T_world_cam) for t in times]
+        items, motion = [], []
+        for tgt, T_w_ts in self.scene_fn(t_mid, times):
+            T_c_ts = [Tcw @ Twt for Tcw, Twt in zip(cams, T_w_ts, strict=True)]
+            if not any(_visible(self.camera, tgt, T) for T in T_c_ts):
+                continue
+            items.append((tgt, T_c_ts[-1]))
+            motion.append(T_c_ts[:-1])
+        img = self.renderer.render(
+            items, background_dn=s.background_dn, noise_sigma_dn=s.noise_sigma_dn, blur_sigma_px=s.blur_sigma_px,
+            motion=motion if n > 1 and items else None, rng=rng if rng is not None else self._rng,
+        )
+        return img, t_mid
+
+    # -------------------------------------------------------------- fault injection
+    def kill(self) -> None:
+        """The camera dies: no more frames, ``stopped`` becomes True (reason "killed")."""
+        self._killed.set()
+
+    @property
+    def skipped(self) -> int:
+        return self._skipped
+
+    @property
+    def stats(self) -> SourceStats:
+        return super().stats
+
+    # -------------------------------------------------------------- benchmark mode
+    def prerender(self, n_frames: int, *, t0_ns: int | None = None, replay_rate_hz: float | None = None) -> None:
+        """Render ``n_frames`` consecutive frames now (scene at t0 + k / frame_rate, camera at its pose
+        now) and switch :meth:`start` to replaying them cyclically at ``replay_rate_hz``."""
+        s = self.settings
+        t0 = self.clock() if t0_ns is None else int(t0_ns)
+        now = self.clock()
+        period = int(1e9 / s.frame_rate_hz)
+        T_now = self.pose_fn(now)
+        frames = []
+        for k in range(int(n_frames)):
+            frames.append(self.render_at(t0 + k * period, T_world_cam=T_now)[0])
+        self._prerendered = frames
+        self.replay_rate_hz = float(replay_rate_hz or s.frame_rate_hz)
+
+    # -------------------------------------------------------------- thread
+    def _run(self) -> None:
+        if self._prerendered is not None:
+            self._run_replay()
+            return
+        s = self.settings
+        period = int(1e9 / s.frame_rate_hz)
+        exp_ns = int(s.exposure_s * 1e9)
+        jitter_ns = s.timestamp_jitter_s * 1e9
+        t_next = self.clock() + period  # first exposure starts one period after start()
+        while not self._stop_event.is_set():
+            if self._killed.is_set():
+                self._mark_stopped("killed (fault injection)")
+                return
+            t_start = t_next
+            # render only once the exposure has ended: the servo history then covers it
+            wait = (t_start + exp_ns + 200_000 - self.clock()) * 1e-9
+            if wait > 0 and self._stop_event.wait(wait):
+                return
+            if self._killed.is_set():
+                self._mark_stopped("killed (fault injection)")
+                return
+            t0 = time.perf_counter()
+            img, t_mid = self.render_at(t_start)
+            self.render_ms.append((time.perf_counter() - t0) * 1e3)
+            if len(self.render_ms) > 500:
+                del self.render_ms[:250]
+            stamp = int(round(t_mid + self._rng.normal(0.0, jitter_ns))) if jitter_ns > 0 else t_mid
+            frame = Frame(self.name, self._next_seq(), stamp, img)
+            delivered = not (self.drop_probability > 0 and self._rng.random() < self.drop_probability)
+            if self.on_frame is not None:
+                self.on_frame(frame, t_mid, delivered)
+            if delivered:
+                self._publish(frame)
+            else:
+                self._count_drop()
+            t_next += period
+            # fallen behind by more than a period: skip exposure slots instead of piling up latency
+            behind = self.clock() - (t_next + exp_ns)
+            if behind > period:
+                k = int(behind // period)
+                t_next += k * period
+                self._skipped += k
+
+    def _run_replay(self) -> None:
+        period = 1e9 / self.replay_rate_hz
+        frames = self._prerendered
+        t_next = float(self.clock())
+        k = 0
+        while not self._stop_event.is_set():
+            if self._killed.is_set():
+                self._mark_stopped("killed (fault injection)")
+                return
+            wait = (t_next - self.clock()) * 1e-9
+            if wait > 0 and self._stop_event.wait(wait):
+                return
+            frame = Frame(self.name, self._next_seq(), self.clock(), frames[k % len(frames)])
+            if self.drop_probability > 0 and self._rng.random() < self.drop_probability:
+                self._count_drop()
+            else:
+                self._publish(frame)
+            k += 1
+            t_next += period
+            if self.clock() - t_next > 5 * period:  # consumer machine stalled: do not burst
+                t_next = float(self.clock())

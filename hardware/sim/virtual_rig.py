@@ -1,0 +1,393 @@
+"""The virtual rig: two gimbals with simulated servos on ONE simulated DYNAMIXEL bus, a rendered
+camera on each, the crane scene, and the ground truth of every frame (hardware/sim only).
+
+The program under test sees only what a real rig gives it: :attr:`VirtualRig.port` (a
+pseudo-terminal with servos 1..4: gimbal0 pan/tilt, gimbal1 pan/tilt) and
+:attr:`VirtualRig.cameras` (frame sources). The rig configures nothing on the servos itself;
+the pipeline's driver does that over the bus, as on real hardware.
+
+True mechanics of a gimbal (DESIGN.md, product of exponentials with the imperfect TRUE axes)::
+
+    θ_axis(t) = sign · (SimServo.output_angle_rad(t) − zero_angle)        (backlash, lag inside)
+    T_world_cam(t) = T_world_gimbal · exp([S_pan] θ_pan) · exp([S_tilt] θ_tilt) · M_gimbal_cam
+
+:meth:`VirtualRig.truth_rig` exports exactly that as a :class:`hardware.rig.Rig` (provenance
+"simulator-truth", ``zero_ticks`` = the hidden zero in encoder ticks), so that the rig's
+encoder -> pose chain reproduces the true pose apart from backlash, lag and quantisation.
+Scoring and bootstrapping only: estimation code never calls it.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from hardware.rig import Rig
+from hardware.sim.scene import (
+    Crane,
+    CraneGeometry,
+    Scene,
+    length_bar_pose,
+    motion_from_dict,
+    pattern_in_front_of,
+    pose_from_spec,
+)
+from hardware.sim.sim_camera import SimCameraSettings, SimCameraSource
+from hardware.sim.truth import FrameTruth, TruthRecorder
+from vision.camera import CameraModel
+from vision.errors import InputError
+from vision.gimbal import TICKS_PER_MOTOR_TURN, AxisModel, GimbalModel
+
+log = logging.getLogger(__name__)
+
+DEFAULT = Path(__file__).with_name("virtual_rig.yaml")
+
+# Nominal camera orientation in the gimbal base frame at home: camera x = gimbal x,
+# camera y = -gimbal z, camera z = gimbal y (looking forward along the base's +y).
+R_GIMBAL_CAM_NOMINAL = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+
+SCENE_OBJECTS = ("tip_board", "length_bar", "cross", "axis_pattern_gimbal0", "axis_pattern_gimbal1")
+
+
+def load_config(path: str | Path = DEFAULT) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"virtual rig file not found: {path}")
+    try:
+        cfg = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise InputError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
+    if not isinstance(cfg, dict):
+        raise InputError(f"{path}: expected a mapping at the top level")
+    return cfg
+
+
+def camera_from_config(d: dict, where: str) -> CameraModel:
+    try:
+        K = [[float(d["fx"]), 0.0, float(d["cx"])], [0.0, float(d["fy"]), float(d["cy"])], [0.0, 0.0, 1.0]]
+        return CameraModel(K=np.array(K), dist=np.asarray(d.get("dist", [0, 0, 0, 0, 0]), float),
+                           image_size=tuple(d.get("image_size", (1626, 1236))))
+    except KeyError as exc:
+        raise InputError(f"{where}: missing field {exc.args[0]!r}") from None
+
+
+@dataclass
+class TrueGimbal:
+    """A gimbal's TRUE mechanics and its two simulated servos.
+
+    ``model.pan.zero_ticks`` / ``model.tilt.zero_ticks`` hold the hidden zero in PHYSICAL motor
+    ticks (the servo model's ``motor_position_ticks`` frame); the exported rig adds the servo's
+    current encoder offset (multi-turn resets, homing offset) so it is in Present Position ticks.
+    """
+
+    name: str
+    model: GimbalModel
+    pan_servo: object
+    tilt_servo: object
+
+    def _axis_angle(self, axis: AxisModel, servo, t_ns: int) -> float:
+        zero_rad = axis.zero_ticks * axis.rad_per_tick
+        return float(axis.sign * (servo.output_angle_rad(t_ns) - zero_rad))
+
+    def angles_rad(self, t_ns: int) -> tuple[float, float]:
+        """True (pan, tilt) axis angles at ``t_ns`` (past or now) [rad]."""
+        return (self._axis_angle(self.model.pan, self.pan_servo, t_ns),
+                self._axis_angle(self.model.tilt, self.tilt_servo, t_ns))
+
+    def T_world_cam(self, t_ns: int) -> np.ndarray:
+        pan, tilt = self.angles_rad(t_ns)
+        return self.model.T_world_cam(pan, tilt)
+
+    def motor_ticks(self, t_ns: int) -> tuple[float, float]:
+        return float(self.pan_servo.motor_position_ticks(t_ns)), float(self.tilt_servo.motor_position_ticks(t_ns))
+
+
+def _encoder_offset_ticks(servo) -> int:
+    """Present Position minus physical motor ticks (multi-turn resets + Homing Offset), an integer."""
+    fn = getattr(servo, "encoder_offset_ticks", None)
+    if callable(fn):
+        return int(fn())
+    with servo._lock:  # the servo model keeps both privately; read them consistently
+        return int(round(servo._turn_offset + servo._get("Homing Offset")))
+
+
+def _default_boards() -> dict:
+    from vision import boards as vb
+
+    out = {"tip_board": vb.MarkerBoard(), "length_bar": vb.LengthBar(), "cross": vb.CalibrationCross()}
+    out["axis_pattern"] = vb.large_axis_pattern()
+    return out
+
+
+class VirtualRig:
+    """The whole simulated rig, built from the YAML (see ``virtual_rig.yaml``).
+
+    Parameters
+    ----------
+    config : the parsed YAML mapping.
+    boards : {"tip_board", "length_bar", "cross", "axis_pattern": board} to override the defaults.
+    frame_rate_hz : override of ``camera_defaults.frame_rate_hz``.
+    """
+
+    def __init__(self, config: dict, *, boards: dict | None = None, frame_rate_hz: float | None = None,
+                 where: str = "virtual_rig.yaml") -> None:
+        self.config = copy.deepcopy(config)
+        self.where = where
+        cfg = self.config
+        seed = int(cfg.get("seed", 0))
+        self.rng = np.random.default_rng(seed)
+        self.name = str(cfg.get("name", "virtual-rig"))
+
+        # cameras (true intrinsics)
+        cams = cfg.get("cameras") or {}
+        if not cams:
+            raise InputError(f"{where}: cameras: missing or empty")
+        self.true_cameras = {str(k): camera_from_config(v, f"{where}: cameras.{k}") for k, v in cams.items()}
+        cam_defaults = dict(cfg.get("camera_defaults") or {})
+        if frame_rate_hz is not None:
+            cam_defaults["frame_rate_hz"] = float(frame_rate_hz)
+        self.camera_settings = SimCameraSettings.from_dict(cam_defaults)
+
+        # servos and gimbals
+        from hardware.sim.dxl_bus import SimulatedBus
+        from hardware.sim.servo_model import SimServo
+
+        sd = cfg.get("servo_defaults") or {}
+        gear = float(sd.get("gear_ratio", 3.0))
+        backlash_rad = float(np.deg2rad(sd.get("backlash_deg", 0.03)))
+        init_max_rad = float(np.deg2rad(sd.get("initial_angle_max_deg", 3.0)))
+        self.servo_profile = {"profile_velocity": int(sd.get("profile_velocity", 300)),
+                              "profile_acceleration": int(sd.get("profile_acceleration", 80))}
+        self.servos: dict[int, SimServo] = {}
+        self.gimbals: dict[str, TrueGimbal] = {}
+        for gname, g in (cfg.get("gimbals") or {}).items():
+            w = f"{where}: gimbals.{gname}"
+            cam = g.get("camera")
+            if cam not in self.true_cameras:
+                raise InputError(f"{w}.camera: {cam!r} is not one of {sorted(self.true_cameras)}")
+            axes, servos = {}, {}
+            for ax in ("pan", "tilt"):
+                a = g.get(ax) or {}
+                sid = int(a["servo_id"])
+                sign = int(a.get("sign", 1))
+                rad_per_tick = 2 * np.pi / (TICKS_PER_MOTOR_TURN * gear)
+                # The servo powers up somewhere in its first turn (0..4095, as a real one reports),
+                # with the gimbal a few degrees off home; the hidden zero follows from both.
+                init_ticks = float(self.rng.uniform(0.0, TICKS_PER_MOTOR_TURN))
+                init_angle = float(self.rng.uniform(-init_max_rad, init_max_rad))
+                zero = a.get("zero_ticks")
+                if zero is None:
+                    zero = init_ticks - sign * init_angle / rad_per_tick
+                else:
+                    zero = float(zero)
+                    init_ticks = zero + sign * init_angle / rad_per_tick
+                axes[ax] = AxisModel(
+                    servo_id=sid, omega=np.asarray(a["omega"], float), q_m=np.asarray(a["q_m"], float),
+                    zero_ticks=float(zero), sign=sign, gear_ratio=gear,
+                    limits_rad=tuple(np.deg2rad(a.get("limits_deg", [-180.0, 180.0]))),
+                )
+                if sid in self.servos:
+                    raise InputError(f"{w}.{ax}.servo_id: {sid} is used twice")
+                servos[ax] = SimServo(sid, str(a.get("model", "mx-64")), gear_ratio=gear,
+                                      backlash_rad=float(np.deg2rad(a["backlash_deg"])) if "backlash_deg" in a else backlash_rad,
+                                      initial_position_ticks=init_ticks)
+                self.servos[sid] = servos[ax]
+            home = g.get("camera_home") or {}
+            M = pose_from_spec(home, f"{w}.camera_home")
+            M[:3, :3] = R_GIMBAL_CAM_NOMINAL @ M[:3, :3]
+            model = GimbalModel(camera=str(cam), pan=axes["pan"], tilt=axes["tilt"], M_gimbal_cam=M,
+                                T_world_gimbal=pose_from_spec(g.get("base") or {}, f"{w}.base"))
+            self.gimbals[str(gname)] = TrueGimbal(str(gname), model, servos["pan"], servos["tilt"])
+        if len(self.gimbals) < 1:
+            raise InputError(f"{where}: gimbals: missing or empty")
+        bcfg = cfg.get("bus") or {}
+        self.bus = SimulatedBus([self.servos[k] for k in sorted(self.servos)], baudrate=int(bcfg.get("baudrate", 1_000_000)),
+                                seed=seed)
+        self.reply_latency_ms = float(bcfg.get("reply_latency_ms", 0.0))
+
+        # scene
+        self.boards = boards if boards is not None else _default_boards()
+        ccfg = cfg.get("crane") or {}
+        self.crane_geometry = CraneGeometry.from_dict(ccfg)
+        self.T_world_crane = pose_from_spec(ccfg.get("base") or {}, f"{where}: crane.base")
+        self.crane = Crane(self.crane_geometry, self.T_world_crane, self.boards.get("tip_board"))
+        init = ccfg.get("initial") or {}
+        self.crane.set_state(np.deg2rad(init.get("slew_deg", 0.0)), np.deg2rad(init.get("boom_deg", 77.0)))
+        self._motion_cfg = ccfg.get("motion") or {"kind": "still"}
+        self.scene = Scene()
+        scfg = cfg.get("scene") or {}
+        present = set(scfg.get("present", ["tip_board"]))
+        unknown = present - set(SCENE_OBJECTS)
+        if unknown:
+            raise InputError(f"{where}: scene.present: unknown objects {sorted(unknown)}; known: {list(SCENE_OBJECTS)}")
+        self._scene_cfg = scfg
+        if "tip_board" in self.boards:
+            self.scene.add("tip_board", self.boards["tip_board"], lambda t: self.crane.T_world_board(t),
+                           present="tip_board" in present, px_per_m=3000.0)
+        if "length_bar" in self.boards:
+            lb = scfg.get("length_bar") or {}
+            self.place_length_bar(lb.get("observation_angle_deg", 0.0), orientation=lb.get("orientation", "horizontal"),
+                                  radius_m=lb.get("radius_m", 4.0), height_m=lb.get("height_m", 0.0),
+                                  present="length_bar" in present)
+        if "cross" in self.boards:
+            # the world frame IS the cross's frame
+            self.scene.add("cross", self.boards["cross"], np.eye(4), present="cross" in present, px_per_m=1500.0)
+        if "axis_pattern" in self.boards:
+            d = float((scfg.get("axis_pattern") or {}).get("distance_m", 2.0))
+            for gname in self.gimbals:
+                self.place_axis_pattern(gname, distance_m=d, present=f"axis_pattern_{gname}" in present)
+
+        # cameras and truth
+        self.truth = TruthRecorder()
+        self.cameras: dict[str, SimCameraSource] = {}
+        for tg in self.gimbals.values():
+            cam = tg.model.camera
+            self.cameras[cam] = SimCameraSource(
+                cam, self.true_cameras[cam], tg.T_world_cam, self.scene.items_world_over, self.camera_settings,
+                on_frame=self._make_recorder(tg), seed=seed + 101 + len(self.cameras),
+            )
+        self._gimbal_of_camera = {tg.model.camera: g for g, tg in self.gimbals.items()}
+        self._started = False
+        self._lock = threading.Lock()
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_yaml(cls, path: str | Path = DEFAULT, **kw) -> VirtualRig:
+        """The virtual rig with the imperfections of a YAML file (default: the shipped one)."""
+        return cls(load_config(path), where=str(path), **kw)
+
+    def place_length_bar(self, observation_angle_deg: float, *, orientation: str = "horizontal", radius_m: float = 4.0,
+                         height_m: float = 0.0, present: bool = True) -> np.ndarray:
+        """Put the length bar at an observation angle around the midpoint between the gimbals (seed Table 1)."""
+        mid = np.mean([g.model.T_world_gimbal[:3, 3] for g in self.gimbals.values()], axis=0)
+        T = length_bar_pose(self.boards["length_bar"], mid, np.deg2rad(float(observation_angle_deg)), radius_m=float(radius_m),
+                            height_m=float(height_m), orientation=orientation)
+        self.scene.add("length_bar", self.boards["length_bar"], T, present=present, px_per_m=3000.0)
+        return T
+
+    def place_axis_pattern(self, gimbal: str, *, distance_m: float = 2.0, present: bool = True) -> np.ndarray:
+        """Put the large step-2 calibration pattern ``distance_m`` in front of a gimbal, facing it."""
+        tg = self.gimbals[gimbal]
+        cam_height = float(tg.model.M_gimbal_cam[2, 3])
+        T = pattern_in_front_of(self.boards["axis_pattern"], tg.model.T_world_gimbal, distance_m=distance_m, height_m=cam_height)
+        self.scene.add(f"axis_pattern_{gimbal}", self.boards["axis_pattern"], T, present=present, px_per_m=2500.0)
+        return T
+
+    def _make_recorder(self, tg: TrueGimbal):
+        def on_frame(frame, t_true_ns: int, delivered: bool) -> None:
+            st = self.crane.state(t_true_ns)
+            pan, tilt = tg.angles_rad(t_true_ns)
+            self.truth.record_frame(FrameTruth(
+                camera=frame.camera, seq=frame.seq, t_true_ns=int(t_true_ns), t_stamp_ns=int(frame.t_exposure_ns),
+                T_world_cam=tg.model.T_world_cam(pan, tilt), pan_rad=pan, tilt_rad=tilt,
+                motor_ticks=tg.motor_ticks(t_true_ns), tip_world_m=self.crane.tip_world_m(state=st),
+                T_world_board=self.crane.T_world_board(state=st), slew_rad=st.slew_rad, boom_rad=st.boom_rad,
+                delivered=delivered,
+            ))
+        return on_frame
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self, *, cameras: bool = True, motion: bool = True) -> VirtualRig:
+        """Start the bus (``port``), the scripted crane motion of the YAML, and the cameras."""
+        with self._lock:
+            if self._started:
+                return self
+            self.bus.start()
+            if self.reply_latency_ms > 0:
+                self.bus.faults.delay(self.reply_latency_ms)
+            if motion:
+                self.crane.set_motion(motion_from_dict(self._motion_cfg))
+            self._started = True
+        if cameras:
+            self.start_cameras()
+        return self
+
+    def start_cameras(self) -> None:
+        for c in self.cameras.values():
+            c.start()
+
+    def stop(self) -> None:
+        for c in self.cameras.values():
+            try:
+                c.stop()
+            except Exception:  # pragma: no cover - best effort at shutdown
+                log.exception("stopping camera %s", c.name)
+        with self._lock:
+            if self._started:
+                self.bus.stop()
+                self._started = False
+
+    def __enter__(self) -> VirtualRig:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    @property
+    def port(self) -> str:
+        """Device path of the simulated bus (after :meth:`start`)."""
+        p = getattr(self.bus, "port", None)
+        if not p:
+            raise RuntimeError("the virtual rig's bus is not started; call start() first")
+        return p
+
+    # ------------------------------------------------------------------ truth
+    def truth_rig(self) -> Rig:
+        """The rig file of simulator truth (provenance "simulator-truth"): scoring/bootstrapping only."""
+        gimbals = {}
+        for name, tg in self.gimbals.items():
+            m = copy.deepcopy(tg.model)
+            m.pan.zero_ticks = tg.model.pan.zero_ticks + _encoder_offset_ticks(tg.pan_servo)
+            m.tilt.zero_ticks = tg.model.tilt.zero_ticks + _encoder_offset_ticks(tg.tilt_servo)
+            gimbals[name] = m
+        boards = {}
+        for k, b in self.boards.items():
+            if hasattr(b, "to_dict"):
+                try:
+                    boards[k] = b.to_dict()
+                except Exception as exc:  # a board without serialisation must not block the export
+                    log.warning("board %s: to_dict failed: %s", k, exc)
+        return Rig(
+            name=f"{self.name}-truth", provenance="simulator-truth", cameras=copy.deepcopy(self.true_cameras),
+            gimbals=gimbals, bus={"port": getattr(self.bus, "port", None), "baudrate": self.bus_baudrate, "protocol": 2.0},
+            T_world_crane=self.T_world_crane.copy(), boards=boards,
+        )
+
+    @property
+    def bus_baudrate(self) -> int:
+        return int((self.config.get("bus") or {}).get("baudrate", 1_000_000))
+
+    def truth_tip_world_m(self, t_ns: int | None = None) -> np.ndarray:
+        """True crane tip (tracked marker centre) in the world at ``t_ns`` (default now), (3,) [m]."""
+        return self.crane.tip_world_m(t_ns)
+
+    def sim_camera_pose(self, cam: str, t_ns: int | None = None) -> np.ndarray:
+        """True T_world_cam of camera ``cam`` at ``t_ns`` (default now)."""
+        if cam not in self._gimbal_of_camera:
+            raise KeyError(f"no camera {cam!r}; cameras: {sorted(self._gimbal_of_camera)}")
+        return self.gimbals[self._gimbal_of_camera[cam]].T_world_cam(time.monotonic_ns() if t_ns is None else int(t_ns))
+
+    def true_angles(self, gimbal: str, t_ns: int | None = None) -> tuple[float, float]:
+        return self.gimbals[gimbal].angles_rad(time.monotonic_ns() if t_ns is None else int(t_ns))
+
+    def truth_meta(self) -> dict:
+        return {
+            "rig": self.truth_rig().to_dict(),
+            "config": self.config,
+            "crane": {"geometry": self.crane_geometry.to_dict(), "T_world_crane": self.T_world_crane.tolist(),
+                      "motion_history": self.crane.motion_history()},
+            "scene": {"present": self.scene.present(),
+                      "poses_now": {n: self.scene.pose(n, time.monotonic_ns()).tolist() for n in self.scene.names}},
+            "cameras": {k: {"skipped": c.skipped, **c.stats.to_dict()} for k, c in self.cameras.items()},
+        }
+
+    def save_truth(self, path: str | Path) -> tuple[Path, Path]:
+        """Write the truth of this run (npz + json) at ``path`` (a stem or directory)."""
+        return self.truth.save(path, extra_meta=self.truth_meta())

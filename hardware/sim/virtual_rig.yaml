@@ -1,0 +1,140 @@
+# The virtual rig: the TRUE geometry and every imperfection the calibration must discover.
+#
+# SI units unless a key says otherwise (`_deg`, `_ms`, `_px`, `_dn`, `_um`). World frame = the
+# calibration cross (origin on the cross, z up). This file is simulator truth: estimation code
+# never reads it; only `hardware.sim`, tests and `--sim` scoring do.
+name: virtual-rig
+seed: 20261213                     # every random imperfection below is drawn from this seed
+
+bus:
+  baudrate: 1000000
+  reply_latency_ms: 0.3            # extra delay of every status reply (USB-serial adapter + servo)
+
+cameras:
+  # Basler scA1600-14gm-like: 1626x1236 mono, 4.4 um pixels, 12 mm lens -> f = 12e-3 / 4.4e-6 = 2727 px.
+  # The two are deliberately a little different; principal points are a few px off the centre
+  # (812.5, 617.5).
+  cam0:
+    image_size: [1626, 1236]
+    pixel_pitch_um: 4.4
+    focal_length_mm: 12.0
+    fx: 2727.9
+    fy: 2726.6
+    cx: 815.9
+    cy: 614.2
+    dist: [-0.101, 0.118, 0.00042, -0.00031, 0.0]   # k1 k2 p1 p2 k3 (OpenCV order)
+  cam1:
+    image_size: [1626, 1236]
+    pixel_pitch_um: 4.4
+    focal_length_mm: 12.0
+    fx: 2733.1
+    fy: 2732.0
+    cx: 809.4
+    cy: 620.8
+    dist: [-0.094, 0.102, -0.00027, 0.00048, 0.0]
+
+camera_defaults:
+  frame_rate_hz: 30.0
+  exposure_ms: 4.0                 # mid-exposure = start + exposure / 2
+  timestamp_jitter_ms: 0.6         # sigma of the stamped time around the true mid-exposure
+  noise_sigma_dn: 2.5              # sensor noise, digital numbers (8 bit)
+  blur_sigma_px: 0.8               # optics blur
+  background_dn: 60.0
+  motion_blur_samples: 3           # poses sampled over the exposure (1 = no motion blur)
+  queue_size: 2                    # bounded frame queue: drop oldest
+
+servo_defaults:
+  gear_ratio: 3.0                  # extra reduction: 4096 * 3 = 12288 ticks per gimbal turn
+  backlash_deg: 0.03               # at the gimbal axis
+  # what the pipeline's driver should configure over the bus (the rig configures nothing itself)
+  profile_velocity: 300            # 0.229 rpm units at the motor
+  profile_acceleration: 80         # 214.577 rev/min^2 units at the motor
+  # Hidden encoder zeros: each servo powers up at a random position in its first motor turn
+  # (0..4095 ticks, as a real one reports) with the gimbal up to +-initial_angle_max_deg off its
+  # home; the zero (Present Position at gimbal home) follows, i.e. ~-100..4200 ticks, drawn from
+  # `seed`. An axis may pin it with `zero_ticks:`.
+  initial_angle_max_deg: 3.0
+
+gimbals:
+  # Gimbal base frame: origin at the foot of the pan axis, z up, y forward (home viewing
+  # direction), x right. Camera home orientation: camera x = gimbal x, camera y = -gimbal z,
+  # camera z = gimbal y, then `rotvec_deg` on top of that.
+  gimbal0:
+    camera: cam0
+    base:                          # T_world_gimbal: position + rotation vector (deg)
+      position_m: [-2.0, -4.0, 1.0]
+      rotvec_deg: [0.35, -0.25, -6.0]      # platform not level by ~0.4 deg; toed in by 6 deg
+    pan:
+      servo_id: 1
+      model: mx-64
+      omega: [0.0011, -0.0009, 1.0]         # pan axis leans ~0.08 deg from the base z
+      q_m: [0.003, -0.002, 0.0]
+      sign: 1
+      limits_deg: [-170.0, 170.0]
+    tilt:
+      servo_id: 2
+      model: mx-28
+      omega: [1.0, 0.0038, 0.0052]          # ~0.30 deg from perpendicular to the pan axis
+      q_m: [0.0, 0.016, 0.135]              # misses the pan axis by ~18 mm
+      sign: 1
+      limits_deg: [-60.0, 75.0]
+    camera_home:                            # M_gimbal_cam
+      position_m: [0.006, 0.056, 0.178]     # camera centre ~58 mm off the tilt axis
+      rotvec_deg: [0.25, -0.35, 0.18]
+  gimbal1:
+    camera: cam1
+    base:
+      position_m: [2.0, -4.0, 1.0]
+      rotvec_deg: [-0.3, 0.4, 5.0]
+    pan:
+      servo_id: 3
+      model: mx-64
+      omega: [-0.0013, 0.0007, 1.0]
+      q_m: [-0.002, 0.004, 0.0]
+      sign: 1
+      limits_deg: [-170.0, 170.0]
+    tilt:
+      servo_id: 4
+      model: mx-28
+      omega: [1.0, -0.0045, -0.0041]        # ~0.35 deg from perpendicular to the pan axis
+      q_m: [0.0, -0.013, 0.128]             # misses the pan axis by ~17 mm
+      sign: 1
+      limits_deg: [-60.0, 75.0]
+    camera_home:
+      position_m: [-0.008, 0.049, 0.171]
+      rotvec_deg: [-0.2, 0.3, -0.25]
+
+crane:
+  # Hiab XS 111-like loader crane. The boom (with its fixed outer section) is one rigid arm
+  # from the lift pivot to the tracked marker; fitted to seed 002 Table 2 (reference radius vs
+  # boom angle, 16 points, max residual 1.7 mm):
+  #   radius(b) = pivot_radius + arm_length * cos(b - arm_angle_offset)
+  #   height(b) = pivot_height + arm_length * sin(b - arm_angle_offset)
+  base:                            # T_world_crane: origin on the slewing axis at the floor, z = axis
+    position_m: [0.0, -2.5, 0.0]
+    rotvec_deg: [0.25, -0.15, 90.0]   # crane x (boom at slew 0) = world +y; slewing axis ~0.3 deg off vertical
+  pivot_radius_m: -0.2402
+  pivot_height_m: 2.6
+  arm_length_m: 4.0721
+  arm_angle_offset_deg: 77.146
+  boom_limits_deg: [45.0, 125.0]
+  slew_limits_deg: [-170.0, 170.0]
+  # The tip board hangs at the hook pivot: vertical, facing the slewing axis (where the cameras
+  # are), turning with the slew. "boom" instead pitches it with the boom angle.
+  board_mount: hanging
+  initial: {slew_deg: 0.0, boom_deg: 77.0}
+  motion:                          # the scripted default (seed: ~20 s per +-60 deg sweep)
+    kind: slew                     # slew | boom | still | manual
+    boom_deg: 77.0
+    slew_amplitude_deg: 60.0
+    sweep_s: 20.0
+
+scene:
+  present: [tip_board]             # tip_board | length_bar | cross | axis_pattern_gimbal0 | axis_pattern_gimbal1
+  length_bar:
+    observation_angle_deg: 0.0     # around the midpoint between the gimbals, + = to the right (+x)
+    radius_m: 4.0                  # horizontal distance from that midpoint (4 m: at the cross)
+    height_m: 0.0                  # height of the bar centre in the world
+    orientation: horizontal        # horizontal | vertical
+  axis_pattern:
+    distance_m: 2.0                # in front of the gimbal along its home viewing direction
