@@ -1,0 +1,648 @@
+"""DYNAMIXEL Protocol 2.0 servo bus driver on ``dynamixel-sdk`` (MX-28/MX-64 (2.0), XM430).
+
+One :class:`DynamixelBus` owns one serial port. Every port access goes through one lock
+(the SDK's ``PortHandler`` is not thread-safe), so the tracker's control loop, a gimbal
+command thread and a status poller can share the bus.
+
+Per control cycle the tracker calls :meth:`DynamixelBus.sync_read_state` (one SYNC READ of
+Present Current, Velocity and Position, addresses 126..135, for all servos) and
+:meth:`DynamixelBus.sync_write_goal_positions` (one SYNC WRITE of Goal Position).
+
+Timing. The SDK computes its packet timeout as ``tx_time * bytes + 2 * LATENCY_TIMER + 2`` ms
+with the module constant ``LATENCY_TIMER = 16`` (the FTDI default), i.e. ~34 ms before a
+missing reply is noticed. Replies that do arrive are returned as soon as they are complete
+(the SDK busy-polls the port), so the constant only costs time on faults. We use a
+``PortHandler`` subclass whose timeout uses the adapter's real latency timer (read from
+``/sys/bus/usb-serial/devices/<tty>/latency_timer`` for a ttyUSB, 0 for a pseudo-terminal),
+and warn when that timer is above 1 ms (set it with
+``echo 1 | sudo tee /sys/bus/usb-serial/devices/ttyUSB0/latency_timer``).
+
+Faults. A missing (timeout) or damaged (CRC) reply is retried ``retries`` times; then the
+servo's values are left out of the :class:`BusSample` and a :class:`ServoFault` says which
+servo and what went wrong, in the sample and in :attr:`DynamixelBus.faults`. The other
+servos are still read. A status packet with the alert bit set gets its Hardware Error Status
+decoded (input voltage, overheating, motor encoder, electrical shock, overload).
+
+Shutdown. :meth:`DynamixelBus.close` turns torque off on every servo this bus touched. It is
+also registered with :mod:`atexit`, which runs after Ctrl-C (``KeyboardInterrupt``) and, since
+:meth:`open` installs a SIGTERM handler raising ``SystemExit`` if none is set, after SIGTERM.
+"""
+
+from __future__ import annotations
+
+import atexit
+import functools
+import logging
+import os
+import signal
+import threading
+import time
+import weakref
+from collections import deque
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+
+import dynamixel_sdk as sdk
+from dynamixel_sdk import port_handler as _sdk_port_handler
+
+from hardware import control_tables as ct
+from vision.errors import StereotrackError
+
+log = logging.getLogger(__name__)
+
+_PKT_ID = 4
+_PKT_ERROR = 8
+_RETRYABLE = (sdk.COMM_RX_TIMEOUT, sdk.COMM_RX_CORRUPT, sdk.COMM_PORT_BUSY, sdk.COMM_TX_FAIL)
+_ERROR_NAMES = {
+    1: "result fail",
+    2: "instruction error",
+    3: "CRC error",
+    4: "data range error",
+    5: "data length error",
+    6: "data limit error",
+    7: "access error",
+}
+_sdk_latency_warned = False
+
+
+class ServoError(StereotrackError):
+    """A servo refused a command, or the bus failed; the message names servo, port, item."""
+
+
+class ServoNotFoundError(ServoError):
+    """Servos that do not answer on the port at the baud rate."""
+
+
+@dataclass(frozen=True)
+class ServoFault:
+    """One fault of one servo: ``kind`` is "timeout", "corrupt", "hardware", "protocol" or "range"."""
+
+    servo_id: int
+    kind: str
+    detail: str
+    t_ns: int
+
+
+@dataclass(frozen=True)
+class BusSample:
+    """One SYNC READ of present state. Servos that failed are missing from the dicts.
+
+    ``t_ns`` is ``time.monotonic_ns()`` when the last reply was complete; ``t_request_ns``
+    when the instruction was sent (the servos sample in between); ``t_reply_ns`` per servo.
+    Positions are signed 32-bit ticks (multi-turn in extended position mode), velocities in
+    0.229 rev/min units, currents in the model's current unit (MX-28: load, 0.1 %).
+    """
+
+    t_ns: int
+    positions: dict[int, int]
+    velocities: dict[int, int]
+    currents: dict[int, int]
+    faults: tuple[ServoFault, ...] = ()
+    t_request_ns: int = 0
+    t_reply_ns: dict[int, int] = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return not self.faults
+
+
+@dataclass(frozen=True)
+class ServoInfo:
+    servo_id: int
+    model_number: int
+    model_name: str
+    firmware_version: int
+
+
+class _PortHandler(sdk.PortHandler):
+    """``PortHandler`` with a packet timeout from the adapter's real latency (not 16 ms)
+    and a monotonic clock (the SDK uses wall time, which NTP may step)."""
+
+    def __init__(self, port_name: str, latency_ms: float, margin_ms: float):
+        super().__init__(port_name)
+        self.latency_ms = float(latency_ms)
+        self.margin_ms = float(margin_ms)
+
+    def setPacketTimeout(self, packet_length):  # noqa: N802 - SDK API
+        self.packet_start_time = self.getCurrentTime()
+        self.packet_timeout = self.tx_time_per_byte * packet_length + 2.0 * self.latency_ms + self.margin_ms
+
+    def getCurrentTime(self):  # noqa: N802 - SDK API
+        return time.monotonic_ns() / 1e6
+
+
+def adapter_latency_ms(port: str) -> float | None:
+    """The USB-serial adapter's latency timer in ms, 0 for a pty, None if unknown."""
+    real = os.path.realpath(port)
+    name = os.path.basename(real)
+    path = f"/sys/bus/usb-serial/devices/{name}/latency_timer"
+    try:
+        with open(path) as fh:
+            return float(fh.read().strip())
+    except (OSError, ValueError):
+        pass
+    if real.startswith("/dev/pts/") or "/pty" in real:
+        return 0.0
+    return None
+
+
+def _to_unsigned(value: int, size: int) -> int:
+    return int(value) & ((1 << (8 * size)) - 1)
+
+
+def _to_signed(value: int, size: int) -> int:
+    bits = 8 * size
+    value &= (1 << bits) - 1
+    return value - (1 << bits) if value >= 1 << (bits - 1) else value
+
+
+def _close_at_exit(ref: weakref.ref) -> None:
+    bus = ref()
+    if bus is not None:
+        try:
+            bus.close()
+        except Exception:  # at exit nothing may raise
+            log.exception("closing DYNAMIXEL bus at exit")
+
+
+def _sigterm_to_exit(signum, frame):
+    raise SystemExit(128 + signum)
+
+
+class DynamixelBus:
+    """A DYNAMIXEL Protocol 2.0 bus on one serial port; thread-safe (one lock).
+
+    Parameters
+    ----------
+    port : device path (``/dev/ttyUSB0``, ``/dev/serial/by-id/...``, or a simulator's pty)
+    baudrate : bits/s (must match the servos' Baud Rate item)
+    retries : extra attempts after a timeout or a corrupt reply, before a fault is reported
+    timeout_margin_ms : added to every packet timeout (scheduling slack); default 2 ms on a
+        real adapter, 10 ms on a pty (the simulator is a Python process on a shared machine)
+    """
+
+    def __init__(self, port: str, baudrate: int = 1_000_000, *, retries: int = 3,
+                 timeout_margin_ms: float | None = None, max_faults: int = 1000):
+        if retries < 0:
+            raise ValueError(f"retries must be >= 0, got {retries}")
+        self.port = port
+        self.baudrate = int(baudrate)
+        self.retries = int(retries)
+        self._margin_ms = timeout_margin_ms
+        self.faults: deque[ServoFault] = deque(maxlen=max_faults)
+        self.stats = {"retries": 0, "timeouts": 0, "corrupt": 0, "sync_reads": 0, "sync_writes": 0}
+        self._lock = threading.RLock()
+        self._port: _PortHandler | None = None
+        self._ph = sdk.PacketHandler(2.0)
+        self._info: dict[int, ServoInfo] = {}
+        self._mode: dict[int, int] = {}
+        self._limits: dict[int, tuple[int, int]] = {}
+        self._touched: set[int] = set()
+        self._hw_status: dict[int, tuple[int, int]] = {}  # id -> (status byte, t_ns read)
+        self._atexit = None
+        self.latency_ms: float = 0.0
+
+    # ------------------------------------------------------------------ lifecycle
+    def open(self) -> None:
+        """Open the port at the baud rate; warn about slow latency timers."""
+        global _sdk_latency_warned
+        with self._lock:
+            if self._port is not None:
+                return
+            lat = adapter_latency_ms(self.port)
+            if lat is not None and lat > 1:
+                log.warning(
+                    "%s: USB-serial latency timer is %g ms (> 1 ms): every reply waits that long "
+                    "in the adapter; set it to 1: echo 1 | sudo tee /sys/bus/usb-serial/devices/%s/latency_timer",
+                    self.port, lat, os.path.basename(os.path.realpath(self.port)))
+            sdk_lat = _sdk_port_handler.LATENCY_TIMER
+            if sdk_lat > 1 and not _sdk_latency_warned:
+                _sdk_latency_warned = True
+                log.warning(
+                    "dynamixel_sdk LATENCY_TIMER is %d ms: the SDK's own packet timeout is %.0f ms; "
+                    "this driver's port handler uses the adapter's latency (%s ms) instead",
+                    sdk_lat, 2 * sdk_lat + 2, "unknown, assuming the SDK's" if lat is None else f"{lat:g}")
+            self.latency_ms = float(sdk_lat if lat is None else lat)
+            is_pty = lat == 0.0
+            margin = self._margin_ms if self._margin_ms is not None else (10.0 if is_pty else 2.0)
+            ph = _PortHandler(self.port, self.latency_ms, margin)
+            try:
+                ok = ph.openPort() and ph.setBaudRate(self.baudrate)
+            except Exception as exc:  # serial.SerialException, OSError
+                raise ServoError(f"cannot open DYNAMIXEL port {self.port} at {self.baudrate} baud: {exc}") from exc
+            if not ok:
+                raise ServoError(f"cannot open DYNAMIXEL port {self.port}: unsupported baud rate {self.baudrate}")
+            self._port = ph
+            self._atexit = functools.partial(_close_at_exit, weakref.ref(self))
+            atexit.register(self._atexit)
+            if threading.current_thread() is threading.main_thread():
+                try:
+                    if signal.getsignal(signal.SIGTERM) in (signal.SIG_DFL, None):
+                        signal.signal(signal.SIGTERM, _sigterm_to_exit)
+                except (ValueError, OSError):
+                    pass
+
+    def close(self) -> None:
+        """Torque off on every servo this bus touched, then close the port."""
+        got = self._lock.acquire(timeout=1.0)  # at exit another thread may hold it
+        try:
+            if self._port is None:
+                return
+            for sid in sorted(self._touched):
+                try:
+                    self._ph.write1ByteTxRx(self._port, sid, ct.ADDR_TORQUE_ENABLE, 0)
+                except Exception:
+                    log.warning("servo %d on %s: torque off at close failed", sid, self.port)
+            try:
+                self._port.closePort()
+            except Exception:
+                pass
+            self._port = None
+            if self._atexit is not None:
+                atexit.unregister(self._atexit)
+                self._atexit = None
+        finally:
+            if got:
+                self._lock.release()
+
+    def __enter__(self) -> DynamixelBus:
+        self.open()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @property
+    def is_open(self) -> bool:
+        return self._port is not None
+
+    def _require_port(self) -> _PortHandler:
+        if self._port is None:
+            raise ServoError(f"DYNAMIXEL bus {self.port} is not open (call open() first)")
+        return self._port
+
+    # ------------------------------------------------------------------ low level
+    def _fault(self, servo_id: int, kind: str, detail: str) -> ServoFault:
+        f = ServoFault(servo_id, kind, detail, time.monotonic_ns())
+        self.faults.append(f)
+        return f
+
+    def _txrx(self, servo_id: int, what: str, fn, *args):
+        """Call an SDK ``...TxRx`` function with bounded retries; returns its tuple.
+
+        The SDK functions return (..., result, error) with result/error the last two items
+        (``ping``, ``readNByteTxRx``) or (result, error) for writes.
+        """
+        port = self._require_port()
+        last = None
+        for attempt in range(1 + self.retries):
+            out = fn(port, servo_id, *args)
+            result = out[-2] if isinstance(out, tuple) and len(out) >= 2 else out
+            if result == sdk.COMM_SUCCESS:
+                return out
+            last = result
+            if result == sdk.COMM_RX_TIMEOUT:
+                self.stats["timeouts"] += 1
+            elif result == sdk.COMM_RX_CORRUPT:
+                self.stats["corrupt"] += 1
+            if result not in _RETRYABLE:
+                break
+            if attempt < self.retries:
+                self.stats["retries"] += 1
+        kind = "corrupt" if last == sdk.COMM_RX_CORRUPT else "timeout"
+        msg = self._ph.getTxRxResult(last)
+        self._fault(servo_id, kind, f"{what}: {msg} after {1 + self.retries} attempts")
+        if last == sdk.COMM_RX_TIMEOUT:
+            raise ServoNotFoundError(
+                f"servo {servo_id} silent on {self.port} at {self.baudrate} baud ({what}, "
+                f"{1 + self.retries} attempts)")
+        raise ServoError(f"servo {servo_id} on {self.port}: {what} failed: {msg} "
+                         f"({1 + self.retries} attempts)")
+
+    def _item_name(self, servo_id: int, address: int) -> str:
+        info = self._info.get(servo_id)
+        spec = ct.MODELS_BY_NUMBER.get(info.model_number) if info else None
+        f = (spec or ct.MODELS["xm430-w350"]).field_at(address)
+        return f"{f.name} (address {address})" if f else f"address {address}"
+
+    def _check_error(self, servo_id: int, error: int, what: str, *, address: int | None = None,
+                     value: int | None = None) -> None:
+        if error & 0x80:
+            self._note_hardware_error(servo_id)
+        code = error & 0x7F
+        if code:
+            name = _ERROR_NAMES.get(code, f"error {code}")
+            hint = ""
+            if code == 7 and address is not None and address < ct.ADDR_TORQUE_ENABLE:
+                hint = " (EEPROM item: turn torque off first)"
+            elif code in (4, 6) and address == ct.ADDR_GOAL_POSITION and servo_id in self._limits:
+                lo, hi = self._limits[servo_id]
+                hint = f" (position limits {lo}..{hi})"
+            item = self._item_name(servo_id, address) if address is not None else ""
+            val = f" = {value}" if value is not None else ""
+            self._fault(servo_id, "range" if code in (4, 6) else "protocol", f"{what} {item}{val}: {name}")
+            raise ServoError(f"servo {servo_id} on {self.port}: {what} {item}{val} refused: {name}{hint}")
+
+    def _note_hardware_error(self, servo_id: int) -> list[str]:
+        """Read and decode Hardware Error Status (re-read at most every 0.5 s)."""
+        now = time.monotonic_ns()
+        cached = self._hw_status.get(servo_id)
+        if cached is None or now - cached[1] > 500_000_000:
+            status, result, _ = self._ph.read1ByteTxRx(self._require_port(), servo_id,
+                                                       ct.ADDR_HARDWARE_ERROR_STATUS)
+            if result != sdk.COMM_SUCCESS:
+                status = cached[0] if cached else 0
+            self._hw_status[servo_id] = (status, now)
+            cached = self._hw_status[servo_id]
+            names = ct.decode_hardware_error(status) or ["alert bit set"]
+            log.warning("servo %d on %s: hardware error: %s", servo_id, self.port, ", ".join(names))
+        return ct.decode_hardware_error(cached[0]) or ["alert bit set"]
+
+    def read(self, servo_id: int, address: int, size: int, *, signed: bool = False) -> int:
+        """Read one 1/2/4-byte item (retries on timeouts/corrupt replies)."""
+        fn = {1: self._ph.read1ByteTxRx, 2: self._ph.read2ByteTxRx, 4: self._ph.read4ByteTxRx}[size]
+        with self._lock:
+            what = f"read {self._item_name(servo_id, address)}"
+            value, _, error = self._txrx(servo_id, what, fn, address)
+            self._check_error(servo_id, error, "read", address=address)
+        return _to_signed(value, size) if signed else value
+
+    def write(self, servo_id: int, address: int, size: int, value: int) -> None:
+        """Write one 1/2/4-byte item and check the servo's status (error -> ServoError)."""
+        fn = {1: self._ph.write1ByteTxRx, 2: self._ph.write2ByteTxRx, 4: self._ph.write4ByteTxRx}[size]
+        with self._lock:
+            what = f"write {self._item_name(servo_id, address)} = {value}"
+            _, error = self._txrx(servo_id, what, fn, address, _to_unsigned(value, size))
+            self._touched.add(servo_id)
+            if address == ct.ADDR_TORQUE_ENABLE and value and error & 0x80:
+                names = ", ".join(self._note_hardware_error(servo_id))
+                self._fault(servo_id, "hardware", names)
+                raise ServoError(f"servo {servo_id} on {self.port}: torque cannot be enabled: "
+                                 f"hardware error ({names}); reboot the servo")
+            self._check_error(servo_id, error, "write", address=address, value=value)
+
+    # ------------------------------------------------------------------ identification
+    def ping(self, servo_id: int) -> int:
+        """Model number of ``servo_id`` (raises ServoNotFoundError if it does not answer)."""
+        with self._lock:
+            model, _, error = self._txrx(servo_id, "ping", self._ph.ping)
+            if error & 0x80:
+                self._note_hardware_error(servo_id)
+            if servo_id not in self._info or self._info[servo_id].model_number != model:
+                self._info[servo_id] = ServoInfo(servo_id, model, ct.model_name(model), -1)
+            return model
+
+    def identify(self, servo_id: int) -> ServoInfo:
+        """Model number and name, firmware version."""
+        with self._lock:
+            model = self.ping(servo_id)
+            fw = self.read(servo_id, ct.ADDR_FIRMWARE_VERSION, 1)
+            info = ServoInfo(servo_id, model, ct.model_name(model), fw)
+            self._info[servo_id] = info
+            return info
+
+    def scan(self, ids: Iterable[int]) -> dict[int, int]:
+        """{id: model number} of the ids that answer a ping (one attempt each)."""
+        found: dict[int, int] = {}
+        with self._lock:
+            port = self._require_port()
+            for sid in ids:
+                model, result, _ = self._ph.ping(port, sid)
+                if result == sdk.COMM_SUCCESS:
+                    found[sid] = model
+                    self._info.setdefault(sid, ServoInfo(sid, model, ct.model_name(model), -1))
+        return found
+
+    def require(self, ids: Iterable[int]) -> dict[int, ServoInfo]:
+        """Identify every id; raise one ServoNotFoundError listing all that are silent."""
+        ids = list(ids)
+        infos, missing = {}, []
+        for sid in ids:
+            try:
+                infos[sid] = self.identify(sid)
+            except ServoNotFoundError:
+                missing.append(sid)
+        if missing:
+            raise ServoNotFoundError(
+                f"servo ids {missing} silent on {self.port} at {self.baudrate} baud "
+                f"(found {sorted(infos)}); check power, cabling, ids and baud rate")
+        return infos
+
+    def read_hardware_error(self, servo_id: int) -> list[str]:
+        """Decoded Hardware Error Status (empty list = no error)."""
+        return ct.decode_hardware_error(self.read(servo_id, ct.ADDR_HARDWARE_ERROR_STATUS, 1))
+
+    # ------------------------------------------------------------------ configuration
+    def set_torque(self, ids: Iterable[int], on: bool) -> None:
+        for sid in ids:
+            self.write(sid, ct.ADDR_TORQUE_ENABLE, 1, int(bool(on)))
+
+    def torque_enabled(self, servo_id: int) -> bool:
+        return bool(self.read(servo_id, ct.ADDR_TORQUE_ENABLE, 1))
+
+    def _with_torque_off(self, sid: int, fn) -> None:
+        on = self.torque_enabled(sid)
+        if on:
+            self.write(sid, ct.ADDR_TORQUE_ENABLE, 1, 0)
+        fn()
+        if on:
+            self.write(sid, ct.ADDR_TORQUE_ENABLE, 1, 1)
+
+    def set_return_delay(self, ids: Iterable[int], units: int = 0) -> None:
+        """Return Delay Time (2 us units; 0 for speed). EEPROM: torque goes off meanwhile."""
+        for sid in ids:
+            with self._lock:
+                self._with_torque_off(sid, lambda sid=sid: self.write(sid, ct.ADDR_RETURN_DELAY_TIME, 1, units))
+
+    def set_operating_mode(self, ids: Iterable[int], mode: int) -> None:
+        """Operating Mode (3 position, 4 extended position, ...). EEPROM: torque off meanwhile."""
+        for sid in ids:
+            with self._lock:
+                self._with_torque_off(sid, lambda sid=sid: self.write(sid, ct.ADDR_OPERATING_MODE, 1, mode))
+                self._mode[sid] = mode
+
+    def set_position_limits(self, ids: Iterable[int], min_ticks: int, max_ticks: int) -> None:
+        """Min/Max Position Limit (position mode only). EEPROM: torque off meanwhile."""
+        if min_ticks > max_ticks:
+            raise ServoError(f"position limits: min {min_ticks} > max {max_ticks}")
+        for sid in ids:
+            with self._lock:
+                def do(sid=sid):
+                    self.write(sid, ct.ADDR_MAX_POSITION_LIMIT, 4, max_ticks)
+                    self.write(sid, ct.ADDR_MIN_POSITION_LIMIT, 4, min_ticks)
+                self._with_torque_off(sid, do)
+                self._limits[sid] = (min_ticks, max_ticks)
+
+    def set_profile(self, ids: Iterable[int], *, velocity: int, acceleration: int) -> None:
+        """Profile Velocity (0.229 rev/min units) and Profile Acceleration (214.577 rev/min^2)."""
+        for sid in ids:
+            self.write(sid, ct.ADDR_PROFILE_ACCELERATION, 4, acceleration)
+            self.write(sid, ct.ADDR_PROFILE_VELOCITY, 4, velocity)
+
+    def configure_extended_position(self, ids: Iterable[int], *, profile_velocity: int,
+                                    profile_acceleration: int) -> None:
+        """Torque off, operating mode 4 (multi-turn), return delay 0, profile, torque on."""
+        for sid in ids:
+            with self._lock:
+                self.write(sid, ct.ADDR_TORQUE_ENABLE, 1, 0)
+                self.write(sid, ct.ADDR_RETURN_DELAY_TIME, 1, 0)
+                self.write(sid, ct.ADDR_OPERATING_MODE, 1, ct.OP_MODE_EXTENDED_POSITION)
+                self._mode[sid] = ct.OP_MODE_EXTENDED_POSITION
+                self._limits[sid] = (-ct.EXTENDED_POSITION_RANGE, ct.EXTENDED_POSITION_RANGE)
+                self.set_profile([sid], velocity=profile_velocity, acceleration=profile_acceleration)
+                self.write(sid, ct.ADDR_TORQUE_ENABLE, 1, 1)
+
+    def configure_position(self, ids: Iterable[int], *, profile_velocity: int, profile_acceleration: int,
+                           min_ticks: int = 0, max_ticks: int = 4095) -> None:
+        """Torque off, operating mode 3 (one turn, within limits), return delay 0, torque on."""
+        for sid in ids:
+            with self._lock:
+                self.write(sid, ct.ADDR_TORQUE_ENABLE, 1, 0)
+                self.write(sid, ct.ADDR_RETURN_DELAY_TIME, 1, 0)
+                self.write(sid, ct.ADDR_OPERATING_MODE, 1, ct.OP_MODE_POSITION)
+                self._mode[sid] = ct.OP_MODE_POSITION
+                self.write(sid, ct.ADDR_MAX_POSITION_LIMIT, 4, max_ticks)
+                self.write(sid, ct.ADDR_MIN_POSITION_LIMIT, 4, min_ticks)
+                self._limits[sid] = (min_ticks, max_ticks)
+                self.set_profile([sid], velocity=profile_velocity, acceleration=profile_acceleration)
+                self.write(sid, ct.ADDR_TORQUE_ENABLE, 1, 1)
+
+    def reboot(self, servo_id: int, wait_s: float = 2.0) -> None:
+        """REBOOT (clears a hardware error; torque off) and wait until the servo answers."""
+        with self._lock:
+            self._txrx(servo_id, "reboot", self._ph.reboot)
+            self._hw_status.pop(servo_id, None)
+        deadline = time.monotonic() + wait_s
+        while True:
+            time.sleep(0.05)
+            try:
+                with self._lock:
+                    model, result, _ = self._ph.ping(self._require_port(), servo_id)
+                if result == sdk.COMM_SUCCESS:
+                    return
+            except ServoError:
+                pass
+            if time.monotonic() > deadline:
+                raise ServoNotFoundError(f"servo {servo_id} silent on {self.port} {wait_s} s after reboot")
+
+    # ------------------------------------------------------------------ per-cycle I/O
+    def sync_read_state(self, ids: Iterable[int]) -> BusSample:
+        """One SYNC READ of Present Current/Velocity/Position (126..135) for all ``ids``.
+
+        Missing or damaged replies are retried (only the missing ids) up to ``retries``
+        times; servos still missing then get a ServoFault and no values.
+        """
+        ids = list(dict.fromkeys(ids))
+        addr, n = ct.ADDR_STATE_BLOCK, ct.LEN_STATE_BLOCK
+        got: dict[int, tuple[bytes, int, int]] = {}
+        faults: list[ServoFault] = []
+        kind: dict[int, str] = {}
+        with self._lock:
+            port = self._require_port()
+            self.stats["sync_reads"] += 1
+            t_req = time.monotonic_ns()
+            pending = list(ids)
+            for attempt in range(1 + self.retries):
+                if not pending:
+                    break
+                if attempt:
+                    self.stats["retries"] += 1
+                result = self._ph.syncReadTx(port, addr, n, pending, len(pending), False)
+                if result != sdk.COMM_SUCCESS:
+                    port.is_using = False
+                    for sid in pending:
+                        kind[sid] = "timeout"
+                    continue
+                remaining = set(pending)
+                corrupt = False
+                while remaining:
+                    rx, result = self._ph.rxPacket(port, False)
+                    if result == sdk.COMM_SUCCESS:
+                        sid = rx[_PKT_ID]
+                        if sid not in remaining:
+                            continue  # a late reply to an earlier request
+                        error = rx[_PKT_ERROR]
+                        data = bytes(rx[_PKT_ERROR + 1 : _PKT_ERROR + 1 + n])
+                        if error & 0x7F:
+                            remaining.discard(sid)
+                            faults.append(self._fault(sid, "protocol", f"sync read: {_ERROR_NAMES.get(error & 0x7F)}"))
+                            kind.pop(sid, None)
+                            continue
+                        if len(data) != n:
+                            continue
+                        got[sid] = (data, error, time.monotonic_ns())
+                        remaining.discard(sid)
+                    elif result == sdk.COMM_RX_CORRUPT:
+                        corrupt = True
+                        self.stats["corrupt"] += 1
+                    else:
+                        self.stats["timeouts"] += 1
+                        break
+                port.is_using = False
+                for sid in remaining:
+                    kind[sid] = "corrupt" if corrupt else "timeout"
+                pending = [sid for sid in pending if sid in remaining]
+            for sid in pending:
+                what = "damaged replies (CRC)" if kind.get(sid) == "corrupt" else "no reply"
+                faults.append(self._fault(sid, kind.get(sid, "timeout"),
+                                          f"sync read: {what} after {1 + self.retries} attempts"))
+            positions, velocities, currents, t_reply = {}, {}, {}, {}
+            for sid in ids:
+                if sid not in got:
+                    continue
+                data, error, t = got[sid]
+                currents[sid] = _to_signed(data[0] | data[1] << 8, 2)
+                velocities[sid] = _to_signed(int.from_bytes(data[2:6], "little"), 4)
+                positions[sid] = _to_signed(int.from_bytes(data[6:10], "little"), 4)
+                t_reply[sid] = t
+                if error & 0x80:
+                    names = self._note_hardware_error(sid)
+                    faults.append(self._fault(sid, "hardware", ", ".join(names)))
+        t_ns = max(t_reply.values()) if t_reply else time.monotonic_ns()
+        return BusSample(t_ns, positions, velocities, currents, tuple(faults), t_req, t_reply)
+
+    def _check_goal(self, sid: int, goal: int) -> None:
+        mode = self._mode.get(sid)
+        if mode in (ct.OP_MODE_POSITION, ct.OP_MODE_EXTENDED_POSITION, ct.OP_MODE_CURRENT_BASED_POSITION):
+            lo, hi = self._limits.get(sid, (-ct.EXTENDED_POSITION_RANGE, ct.EXTENDED_POSITION_RANGE))
+            if not lo <= goal <= hi:
+                self._fault(sid, "range", f"goal position {goal} outside {lo}..{hi}")
+                raise ServoError(
+                    f"servo {sid} on {self.port}: Goal Position (address {ct.ADDR_GOAL_POSITION}) = {goal} "
+                    f"out of range {lo}..{hi} (operating mode {mode}); nothing was sent")
+
+    def sync_write_goal_positions(self, goals: dict[int, int]) -> None:
+        """One SYNC WRITE of Goal Position (signed ticks). Checked against the limits the
+        bus configured first: a servo silently ignores an out-of-range sync write."""
+        if not goals:
+            return
+        with self._lock:
+            for sid, g in goals.items():
+                self._check_goal(sid, int(g))
+            port = self._require_port()
+            group = sdk.GroupSyncWrite(port, self._ph, ct.ADDR_GOAL_POSITION, 4)
+            for sid, g in goals.items():
+                group.addParam(sid, list(_to_unsigned(int(g), 4).to_bytes(4, "little")))
+                self._touched.add(sid)
+            self.stats["sync_writes"] += 1
+            for _attempt in range(1 + self.retries):
+                result = group.txPacket()
+                port.is_using = False
+                if result == sdk.COMM_SUCCESS:
+                    return
+                self.stats["retries"] += 1
+            raise ServoError(f"sync write of goal positions on {self.port} failed: "
+                             f"{self._ph.getTxRxResult(result)}")
+
+    def write_goal_position(self, servo_id: int, goal: int) -> None:
+        """Single WRITE of Goal Position (the servo checks it; errors raise ServoError)."""
+        with self._lock:
+            self._check_goal(servo_id, int(goal))
+            self.write(servo_id, ct.ADDR_GOAL_POSITION, 4, int(goal))
+
+    def read_present_position(self, servo_id: int) -> int:
+        return self.read(servo_id, ct.ADDR_PRESENT_POSITION, 4, signed=True)
+
+    def __repr__(self) -> str:
+        state = "open" if self.is_open else "closed"
+        return f"DynamixelBus({self.port!r}, {self.baudrate}, {state})"
