@@ -34,6 +34,7 @@ import atexit
 import functools
 import logging
 import os
+import select
 import signal
 import threading
 import time
@@ -122,6 +123,7 @@ class _PortHandler(sdk.PortHandler):
         super().__init__(port_name)
         self.latency_ms = float(latency_ms)
         self.margin_ms = float(margin_ms)
+        self.blocking_wait = True
 
     def setPacketTimeout(self, packet_length):  # noqa: N802 - SDK API
         self.packet_start_time = self.getCurrentTime()
@@ -129,6 +131,16 @@ class _PortHandler(sdk.PortHandler):
 
     def getCurrentTime(self):  # noqa: N802 - SDK API
         return time.monotonic_ns() / 1e6
+
+    def readPort(self, length):  # noqa: N802 - SDK API
+        # The SDK spins on a non-blocking read until the reply is complete. On a 2-core
+        # machine that spin takes the CPU from whoever must answer (a simulator process,
+        # the USB stack); instead sleep in select() until bytes arrive or the packet times out.
+        if self.blocking_wait and self.ser.in_waiting == 0:
+            left_ms = self.packet_timeout - (self.getCurrentTime() - self.packet_start_time)
+            if left_ms > 0:
+                select.select([self.ser.fileno()], [], [], min(left_ms, 50.0) / 1000.0)
+        return self.ser.read(length)
 
 
 def adapter_latency_ms(port: str) -> float | None:
@@ -179,16 +191,21 @@ class DynamixelBus:
     retries : extra attempts after a timeout or a corrupt reply, before a fault is reported
     timeout_margin_ms : added to every packet timeout (scheduling slack); default 2 ms on a
         real adapter, 10 ms on a pty (the simulator is a Python process on a shared machine)
+    busy_poll : spin on the port while waiting for a reply, as the SDK does (lowest latency
+        on an idle machine); default False: sleep in select() until bytes arrive, which
+        leaves the CPU to the process that must answer
     """
 
     def __init__(self, port: str, baudrate: int = 1_000_000, *, retries: int = 3,
-                 timeout_margin_ms: float | None = None, max_faults: int = 1000):
+                 timeout_margin_ms: float | None = None, max_faults: int = 1000,
+                 busy_poll: bool = False):
         if retries < 0:
             raise ValueError(f"retries must be >= 0, got {retries}")
         self.port = port
         self.baudrate = int(baudrate)
         self.retries = int(retries)
         self._margin_ms = timeout_margin_ms
+        self.busy_poll = bool(busy_poll)
         self.faults: deque[ServoFault] = deque(maxlen=max_faults)
         self.stats = {"retries": 0, "timeouts": 0, "corrupt": 0, "sync_reads": 0, "sync_writes": 0}
         self._lock = threading.RLock()
@@ -226,6 +243,7 @@ class DynamixelBus:
             is_pty = lat == 0.0
             margin = self._margin_ms if self._margin_ms is not None else (10.0 if is_pty else 2.0)
             ph = _PortHandler(self.port, self.latency_ms, margin)
+            ph.blocking_wait = not self.busy_poll
             try:
                 ok = ph.openPort() and ph.setBaudRate(self.baudrate)
             except Exception as exc:  # serial.SerialException, OSError
