@@ -1,0 +1,587 @@
+"""Streaming the live tracker to rerun (viewer, gRPC server and/or ``.rrd`` file).
+
+The loop calls :meth:`RerunPublisher.publish` once per stereo result; that only puts the result
+on a bounded queue (drop-newest when full, counted) and returns at once, so the loop never
+blocks on rerun. A worker thread drains the queue in batches of up to ``batch_s`` and sends each
+entity of the batch as *columns* (``send_columns``): one rerun call per entity per batch instead
+of one ``rr.log`` per entity per frame (about 0.13 ms each, which at 100 Hz and ~30 entities would
+eat a core). Camera images are decimated (every ``image_every_n``-th call of
+:meth:`publish_images`), JPEG-encoded in the worker with OpenCV (which releases the GIL) and
+logged with the detections drawn over them.
+
+Everything goes to a dedicated :class:`rerun.RecordingStream` (never the global one), so several
+publishers can coexist (tests, replays). Entity names, components and units are the schema in
+``recordings/README.md``; :data:`SCHEMA` lists them too. Two timelines: ``frame`` (sequence = the
+stereo frame index) and ``capture_time`` (duration = the pair's monotonic capture time [ns]).
+"""
+
+from __future__ import annotations
+
+import collections
+import os
+import queue
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tracker.types import StereoResult
+from vision.errors import InputError, StereotrackError
+
+FRAME_TIMELINE = "frame"
+CAPTURE_TIMELINE = "capture_time"
+
+#: entity path -> (archetype, what, unit); the documented schema (recordings/README.md)
+SCHEMA: dict[str, tuple[str, str, str]] = {
+    "world": ("ViewCoordinates, AnnotationContext (static)", "world frame (z up), marker id -> label", "m"),
+    "world/{gimbal}": ("Transform3D + TransformAxes3D (static)", "gimbal base pose T_world_gimbal", "m"),
+    "world/crane": ("Transform3D + TransformAxes3D + LineStrips3D (static)", "crane frame T_world_crane, slewing axis", "m"),
+    "world/{cam}": ("Transform3D per frame; Pinhole (static)", "camera pose T_world_cam at exposure; intrinsics", "m, px"),
+    "world/{cam}/image": ("EncodedImage (JPEG), decimated", "camera frame", "DN"),
+    "world/{cam}/image/detections": ("LineStrips2D, class_ids = marker id", "detected marker outlines", "px"),
+    "world/{cam}/image/roi": ("Boxes2D", "region of interest searched", "px"),
+    "world/tip": ("Points3D", "measured crane-tip point", "m"),
+    "world/tip_filtered": ("Points3D", "Kalman-filtered tip", "m"),
+    "world/tip_trail": ("LineStrips3D", "filtered tip over the last trail_s seconds (per batch)", "m"),
+    "world/tip_truth": ("Points3D", "simulator truth of the tip (only when the caller passes it)", "m"),
+    "world/markers": ("Points3D, class_ids = marker id", "every triangulated marker corner, M x 4 points", "m"),
+    "world/board": ("Transform3D + TransformAxes3D", "tip-board pose T_world_board", "m"),
+    "world/boom": ("LineStrips3D", "crane line: slewing axis -> tip (when the crane frame is known)", "m"),
+    "timeseries/tip/{x,y,z}": ("Scalars", "measured tip, world frame", "m"),
+    "timeseries/tip_filtered/{x,y,z}": ("Scalars", "filtered tip, world frame", "m"),
+    "timeseries/tip_velocity/{x,y,z}": ("Scalars", "filtered tip velocity", "m/s"),
+    "timeseries/boom/{slew_rad,boom_rad,radius_m,height_m}": ("Scalars", "crane configuration", "rad, m"),
+    "timeseries/encoder/{gimbal}/{pan,tilt}": ("Scalars", "axis angles at exposure", "rad"),
+    "timeseries/image_error/{gimbal}/{x,y}": ("Scalars", "target minus set point", "px"),
+    "timeseries/pid/{gimbal}/{pan,tilt}": ("Scalars", "commanded goal-angle rate", "rad/s"),
+    "timeseries/latency/{stage}": ("Scalars", "per-stage latency", "ms"),
+    "timeseries/dropped/{key}": ("Scalars", "running drop counts", "count"),
+    "timeseries/lost/{cam}": ("Scalars", "1 when the camera did not see the tip marker", "-"),
+    "timeseries/markers_triangulated": ("Scalars", "markers triangulated in the frame", "count"),
+    "timeseries/triangulation_residual_mm": ("Scalars", "mean ray-distance residual of the frame", "mm"),
+    "timeseries/fit_rms_mm": ("Scalars", "RMS of the rigid board fit", "mm"),
+    "timeseries/gated": ("Scalars", "1 when the filter gated the measurement out", "-"),
+    "timeseries/tip_error_mm": ("Scalars", "|measured tip - truth| (only when truth is known)", "mm"),
+    "timeseries/publisher/dropped": ("Scalars", "results dropped by the publisher queue", "count"),
+    "meta/rig": ("TextDocument (static)", "the rig file (YAML) the run used", "-"),
+    "meta/log": ("TextLog", "events (start, faults, re-acquisition...)", "-"),
+}
+
+
+@dataclass
+class PublisherStats:
+    published: int = 0  # results accepted onto the queue
+    dropped: int = 0  # results refused because the queue was full
+    sent: int = 0  # results sent to rerun by the worker
+    images_sent: int = 0
+    images_dropped: int = 0
+    batches: int = 0
+    worker_s: float = 0.0  # time the worker spent sending [s]
+    errors: int = 0
+
+
+def viewer_available() -> tuple[bool, str]:
+    """Can a rerun viewer window be spawned here? (binary on PATH or next to Python, and a display)."""
+    exe = Path(sys.executable).with_name("rerun")
+    import shutil
+
+    if not (exe.exists() or shutil.which("rerun")):
+        return False, "the rerun viewer binary is not installed (pip install rerun-sdk provides `rerun`)"
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        return False, "no display (DISPLAY and WAYLAND_DISPLAY are unset); use --serve or --record instead"
+    return True, ""
+
+
+def _ns_durations(t_ns) -> np.ndarray:
+    return np.asarray(t_ns, dtype=np.int64).astype("timedelta64[ns]")
+
+
+def _corner_strips(corners_px: np.ndarray) -> np.ndarray:
+    """(K, 4, 2) marker corners -> (K, 5, 2) closed outlines."""
+    c = np.asarray(corners_px, dtype=np.float32).reshape(-1, 4, 2)
+    return np.concatenate([c, c[:, :1]], axis=1)
+
+
+class _Batch:
+    """Accumulates per-entity rows of one worker batch, then sends them as columns."""
+
+    def __init__(self) -> None:
+        self.scalars: dict[str, tuple[list[int], list[int], list[float]]] = {}
+        self.points: dict[str, tuple[list[int], list[int], list[np.ndarray], list[np.ndarray | None]]] = {}
+        self.transforms: dict[str, tuple[list[int], list[int], list[np.ndarray]]] = {}
+
+    def scalar(self, entity: str, frame: int, t_ns: int, value) -> None:
+        if value is None:
+            return
+        v = float(value)
+        if not np.isfinite(v):
+            return
+        f, t, vals = self.scalars.setdefault(entity, ([], [], []))
+        f.append(frame)
+        t.append(t_ns)
+        vals.append(v)
+
+    def point(self, entity: str, frame: int, t_ns: int, positions, class_ids=None) -> None:
+        f, t, pos, cls = self.points.setdefault(entity, ([], [], [], []))
+        f.append(frame)
+        t.append(t_ns)
+        pos.append(np.asarray(positions, dtype=np.float32).reshape(-1, 3))
+        cls.append(None if class_ids is None else np.asarray(class_ids, dtype=np.uint16).ravel())
+
+    def transform(self, entity: str, frame: int, t_ns: int, T) -> None:
+        f, t, Ts = self.transforms.setdefault(entity, ([], [], []))
+        f.append(frame)
+        t.append(t_ns)
+        Ts.append(np.asarray(T, dtype=float))
+
+    def send(self, rec) -> None:
+        import rerun as rr
+
+        def idx(f, t):
+            return [rr.TimeColumn(FRAME_TIMELINE, sequence=f), rr.TimeColumn(CAPTURE_TIMELINE, duration=_ns_durations(t))]
+
+        for entity, (f, t, vals) in self.scalars.items():
+            rec.send_columns(entity, indexes=idx(f, t), columns=rr.Scalars.columns(scalars=np.asarray(vals)))
+        for entity, (f, t, pos, cls) in self.points.items():
+            lengths = [len(p) for p in pos]
+            kw: dict[str, Any] = {"positions": np.concatenate(pos) if pos else np.zeros((0, 3), np.float32)}
+            if all(c is not None for c in cls):
+                kw["class_ids"] = np.concatenate(cls) if cls else np.zeros(0, np.uint16)
+            rec.send_columns(entity, indexes=idx(f, t), columns=rr.Points3D.columns(**kw).partition(lengths))
+        for entity, (f, t, Ts) in self.transforms.items():
+            T = np.stack(Ts)
+            rec.send_columns(
+                entity, indexes=idx(f, t),
+                columns=rr.Transform3D.columns(translation=T[:, :3, 3], mat3x3=T[:, :3, :3]),
+            )
+
+
+class RerunPublisher:
+    """Publishes :class:`~tracker.types.StereoResult` s to rerun from a worker thread.
+
+    Parameters
+    ----------
+    spawn : spawn a rerun viewer and stream to it (raises :class:`InputError` with one clear line
+        when no viewer can be spawned here, e.g. no display).
+    serve : serve the stream over gRPC (``rerun+http://HOST:PORT/proxy``) for viewers to connect;
+        an int is the port, True means 9876.
+    record_path : also write an ``.rrd`` file.
+    connect_url : stream to an already running viewer/server at this gRPC url.
+    image_every_n : log one in N calls of :meth:`publish_images` (decimation).
+    max_queue : capacity of the result queue; a full queue drops the new result (counted).
+    batch_s : the worker sends what arrived within this time as one batch (viewer lag).
+    trail_s : length of the tip trail [s].
+    jpeg_quality : JPEG quality of the logged images.
+    recording_id : rerun recording id (default: a random one); it becomes the catalog segment id.
+    """
+
+    def __init__(
+        self,
+        *,
+        spawn: bool = False,
+        serve: bool | int = False,
+        record_path: str | Path | None = None,
+        connect_url: str | None = None,
+        application_id: str = "stereotrack",
+        recording_id: str | None = None,
+        image_every_n: int = 10,
+        max_queue: int = 256,
+        batch_s: float = 0.1,
+        trail_s: float = 5.0,
+        jpeg_quality: int = 75,
+    ) -> None:
+        if image_every_n < 1:
+            raise InputError(f"image_every_n must be >= 1, got {image_every_n}")
+        if max_queue < 1:
+            raise InputError(f"max_queue must be >= 1, got {max_queue}")
+        if spawn:
+            ok, why = viewer_available()
+            if not ok:
+                raise InputError(f"cannot spawn a rerun viewer: {why}")
+        self.spawn = bool(spawn)
+        self.serve = serve
+        self.record_path = Path(record_path) if record_path is not None else None
+        self.connect_url = connect_url
+        self.application_id = application_id
+        self.recording_id = recording_id
+        self.image_every_n = int(image_every_n)
+        self.batch_s = float(batch_s)
+        self.trail_s = float(trail_s)
+        self.jpeg_quality = int(jpeg_quality)
+        self.stats = PublisherStats()
+        self.url: str | None = None
+        self._queue: queue.Queue = queue.Queue(maxsize=int(max_queue))
+        self._images: queue.Queue = queue.Queue(maxsize=4)
+        self._image_calls = 0
+        self._last_index: tuple[int, int] | None = None
+        self._trail: collections.deque = collections.deque()
+        self._thread: threading.Thread | None = None
+        self._rec = None
+        self._closed = False
+        self._pause = threading.Event()  # tests: stall the worker
+        self._pause.set()
+        self._stop = object()
+        self._log_lock = threading.Lock()
+        self._T_world_crane: np.ndarray | None = None
+        self.enabled = bool(spawn or serve or record_path is not None or connect_url)
+
+    # ------------------------------------------------------------------ lifecycle
+    def __enter__(self) -> RerunPublisher:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def start(self, rig=None, *, recording_name: str | None = None, rig_yaml: str | None = None) -> None:
+        """Open the sinks, log the static scene of ``rig`` (a :class:`hardware.rig.Rig`, or None)
+        and the blueprint, and start the worker thread."""
+        if self._thread is not None:
+            raise StereotrackError("RerunPublisher.start() called twice")
+        if not self.enabled:
+            return
+        import rerun as rr
+
+        rec = rr.RecordingStream(self.application_id, recording_id=self.recording_id)
+        self.recording_id = rec.get_recording_id()
+        sinks = []
+        if self.record_path is not None:
+            self.record_path.parent.mkdir(parents=True, exist_ok=True)
+            sinks.append(rr.FileSink(str(self.record_path)))
+        if self.serve:
+            port = 9876 if self.serve is True else int(self.serve)
+            sinks.append(rr.GrpcServerSink(port=port))
+            self.url = f"rerun+http://127.0.0.1:{port}/proxy"
+        if self.spawn:
+            rr.spawn(connect=False, recording=rec)
+            sinks.append(rr.GrpcSink())
+        if self.connect_url:
+            sinks.append(rr.GrpcSink(self.connect_url))
+        # no time-based log clock: the two timelines of the schema are the only indexes
+        rec.set_log_time_enabled(False)
+        rec.set_log_tick_enabled(False)
+        rec.set_sinks(*sinks)
+        rec.send_blueprint(self.blueprint(rig), make_active=True, make_default=True)
+        if recording_name:
+            rec.send_recording_name(recording_name)
+        self._rec = rec
+        self._log_static(rig, rig_yaml)
+        self._thread = threading.Thread(target=self._worker, name="rerun-publisher", daemon=True)
+        self._thread.start()
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Send everything queued (within ``timeout_s``), flush and close the sinks, so the
+        recording is complete and readable. Safe to call twice and from a SIGINT handler's
+        ``finally``."""
+        if self._closed:
+            return
+        self._closed = True
+        if self._thread is None:
+            return
+        self._pause.set()
+        deadline = time.monotonic() + timeout_s
+        while True:  # the sentinel must get in even when the queue is full
+            try:
+                self._queue.put(self._stop, timeout=0.05)
+                break
+            except queue.Full:
+                if time.monotonic() > deadline:
+                    try:
+                        self._queue.get_nowait()
+                        self.stats.dropped += 1
+                    except queue.Empty:
+                        pass
+        self._thread.join(max(0.1, deadline - time.monotonic()))
+        try:
+            self._rec.flush(timeout_sec=max(0.5, deadline - time.monotonic()))
+        finally:
+            self._rec.disconnect()
+
+    # ------------------------------------------------------------------ hot path
+    def publish(self, result: StereoResult, *, tip_error_mm: float | None = None,
+                truth_tip_world_m: np.ndarray | None = None) -> bool:
+        """Queue one result; never blocks. Returns False when it was dropped (queue full, or
+        the publisher is closed/disabled). ``tip_error_mm``/``truth_tip_world_m`` only when the
+        caller knows the truth (virtual rig scoring)."""
+        if self._thread is None or self._closed:
+            return False
+        self._last_index = (int(result.frame_index), int(result.t_ns))
+        try:
+            self._queue.put_nowait((result, tip_error_mm, truth_tip_world_m))
+        except queue.Full:
+            self.stats.dropped += 1
+            return False
+        self.stats.published += 1
+        return True
+
+    def publish_images(self, frames: dict, detections: dict | None = None, *, frame_index: int | None = None,
+                       t_ns: int | None = None, roi_px: dict | None = None) -> bool:
+        """Offer camera images (decimated: one call in ``image_every_n`` is kept).
+
+        ``frames``: camera name -> uint8 image or an object with ``.image`` (a
+        :class:`hardware.cameras.Frame`); ``detections``: camera name -> (ids, corners_px) or a
+        :class:`vision.markers.MarkerDetection`. The time is ``frame_index``/``t_ns`` or, if not
+        given, the last published result's. Returns True when the images were queued.
+        Encoding happens in the worker; this only keeps references (frames must not be mutated).
+        """
+        if self._thread is None or self._closed:
+            return False
+        self._image_calls += 1
+        if (self._image_calls - 1) % self.image_every_n:
+            return False
+        if frame_index is None or t_ns is None:
+            if self._last_index is None:
+                return False
+            frame_index, t_ns = self._last_index
+        try:
+            self._images.put_nowait((int(frame_index), int(t_ns), dict(frames), dict(detections or {}), dict(roi_px or {})))
+        except queue.Full:
+            self.stats.images_dropped += 1
+            return False
+        return True
+
+    def log_text(self, text: str, level: str = "INFO", *, frame_index: int | None = None, t_ns: int | None = None) -> None:
+        """An event line at ``meta/log`` (rare events only: it is logged from the caller's thread)."""
+        if self._rec is None or self._closed:
+            return
+        import rerun as rr
+
+        fi, t = (frame_index, t_ns) if frame_index is not None else (self._last_index or (0, 0))
+        with self._lock():
+            self._rec.set_time(FRAME_TIMELINE, sequence=int(fi))
+            self._rec.set_time(CAPTURE_TIMELINE, duration=np.timedelta64(int(t), "ns"))
+            self._rec.log("meta/log", rr.TextLog(text, level=level))
+
+    def _lock(self) -> threading.Lock:
+        return self._log_lock
+
+    # ------------------------------------------------------------------ static scene, blueprint
+    @staticmethod
+    def blueprint(rig=None):
+        """The crane operator's layout: the 3D world (gimbals, frusta, tip and trail, markers,
+        crane) large on the left; both camera images below it; on the right the tip coordinates,
+        the image errors, encoder angles, PID outputs and the stage latencies."""
+        import rerun.blueprint as rrb
+
+        cams = list(rig.cameras) if rig is not None else ["cam0", "cam1"]
+        images = [rrb.Spatial2DView(name=f"{c} image", origin=f"world/{c}/image") for c in cams]
+        world = rrb.Spatial3DView(
+            name="crane (world)",
+            origin="world",
+            contents=["+ world/**", "- world/*/image/**"],
+        )
+        series = rrb.Vertical(
+            rrb.TimeSeriesView(name="tip [m]", origin="timeseries/tip"),
+            rrb.TimeSeriesView(name="image error [px]", origin="timeseries/image_error"),
+            rrb.TimeSeriesView(name="encoders [rad]", origin="timeseries/encoder"),
+            rrb.TimeSeriesView(name="PID output [rad/s]", origin="timeseries/pid"),
+            rrb.TimeSeriesView(name="latency [ms]", origin="timeseries/latency"),
+        )
+        return rrb.Blueprint(
+            rrb.Horizontal(
+                rrb.Vertical(world, rrb.Horizontal(*images), row_shares=[3, 2]),
+                series,
+                column_shares=[3, 2],
+            ),
+            collapse_panels=False,
+        )
+
+    def _log_static(self, rig, rig_yaml: str | None) -> None:
+        import rerun as rr
+
+        rec = self._rec
+        rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        rec.log(
+            "world",
+            rr.AnnotationContext([rr.ClassDescription(info=rr.AnnotationInfo(id=i, label=f"marker {i}")) for i in range(1000)]),
+            static=True,
+        )
+        if rig is None:
+            return
+        for name, g in rig.gimbals.items():
+            T = np.asarray(g.T_world_gimbal, float)
+            rec.log(f"world/{name}", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]), rr.TransformAxes3D(0.3), static=True)
+            cam = rig.cameras[g.camera]
+            rec.log(
+                f"world/{g.camera}",
+                rr.Pinhole(image_from_camera=cam.K, resolution=list(cam.image_size), camera_xyz=rr.ViewCoordinates.RDF,
+                           image_plane_distance=0.4),
+                static=True,
+            )
+        if rig.T_world_crane is not None:
+            T = np.asarray(rig.T_world_crane, float)
+            rec.log("world/crane", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]), rr.TransformAxes3D(0.5),
+                    rr.LineStrips3D([[[0, 0, 0], [0, 0, 3.0]]], colors=[[200, 200, 200]]), static=True)
+        rec.log("world/board", rr.TransformAxes3D(0.15), static=True)
+        if rig_yaml is None:
+            try:
+                import yaml
+
+                rig_yaml = yaml.safe_dump(rig.to_dict(), sort_keys=False, default_flow_style=None, width=120)
+            except Exception:  # the rig document is informative only
+                rig_yaml = None
+        if rig_yaml:
+            rec.log("meta/rig", rr.TextDocument(rig_yaml, media_type="text/plain"), static=True)
+        self._T_world_crane = None if rig.T_world_crane is None else np.asarray(rig.T_world_crane, float)
+
+    # ------------------------------------------------------------------ worker
+    def pause_worker(self, paused: bool = True) -> None:
+        """Stall (or resume) the worker: for tests of the non-blocking hot path."""
+        if paused:
+            self._pause.clear()
+        else:
+            self._pause.set()
+
+    def _worker(self) -> None:
+        stop = False
+        while not stop:
+            self._pause.wait()
+            items = []
+            try:
+                first = self._queue.get(timeout=0.05)
+            except queue.Empty:
+                first = None
+            if first is self._stop:
+                stop = True
+            elif first is not None:
+                items.append(first)
+                deadline = time.monotonic() + self.batch_s
+                while len(items) < 512:
+                    try:
+                        it = self._queue.get(timeout=max(0.0, deadline - time.monotonic()))
+                    except queue.Empty:
+                        break
+                    if it is self._stop:
+                        stop = True
+                        break
+                    items.append(it)
+            t0 = time.perf_counter()
+            try:
+                if items:
+                    self._send_results(items)
+                self._send_images(final=stop)
+            except Exception as exc:  # a rerun hiccup must not kill the stream
+                self.stats.errors += 1
+                print(f"stereotrack: rerun publisher: {type(exc).__name__}: {exc}", file=sys.stderr)
+            self.stats.worker_s += time.perf_counter() - t0
+
+    def _send_results(self, items) -> None:
+        import rerun as rr
+
+        b = _Batch()
+        T_wc = self._T_world_crane
+        last_boom = None
+        for r, tip_err_mm, truth in items:
+            f, t = int(r.frame_index), int(r.t_ns)
+            for cam, T in r.T_world_cam.items():
+                b.transform(f"world/{cam}", f, t, T)
+            if r.tip_world_m is not None:
+                p = np.asarray(r.tip_world_m, float)
+                b.point("world/tip", f, t, p)
+                for k, ax in enumerate("xyz"):
+                    b.scalar(f"timeseries/tip/{ax}", f, t, p[k])
+            if r.tip_filtered_world_m is not None:
+                p = np.asarray(r.tip_filtered_world_m, float)
+                b.point("world/tip_filtered", f, t, p)
+                for k, ax in enumerate("xyz"):
+                    b.scalar(f"timeseries/tip_filtered/{ax}", f, t, p[k])
+                self._trail.append((t, p))
+            elif r.tip_world_m is not None:
+                self._trail.append((t, np.asarray(r.tip_world_m, float)))
+            if r.tip_velocity_m_s is not None:
+                for k, ax in enumerate("xyz"):
+                    b.scalar(f"timeseries/tip_velocity/{ax}", f, t, r.tip_velocity_m_s[k])
+            if truth is not None:
+                b.point("world/tip_truth", f, t, truth)
+            if tip_err_mm is not None:
+                b.scalar("timeseries/tip_error_mm", f, t, tip_err_mm)
+            ids = np.asarray(r.marker_ids).ravel()
+            corners = np.asarray(r.marker_corners_world_m, float).reshape(-1, 4, 3)
+            b.point("world/markers", f, t, corners.reshape(-1, 3), np.repeat(ids, 4))
+            b.scalar("timeseries/markers_triangulated", f, t, len(ids))
+            if r.T_world_board is not None:
+                b.transform("world/board", f, t, r.T_world_board)
+            if r.boom:
+                for key in ("slew_rad", "boom_rad", "radius_m", "height_m"):
+                    if key in r.boom:
+                        b.scalar(f"timeseries/boom/{key}", f, t, r.boom[key])
+                last_boom = (f, t, r)
+            for g, (pan, tilt) in r.angles_rad.items():
+                b.scalar(f"timeseries/encoder/{g}/pan", f, t, pan)
+                b.scalar(f"timeseries/encoder/{g}/tilt", f, t, tilt)
+            for g, (ex, ey) in r.image_error_px.items():
+                b.scalar(f"timeseries/image_error/{g}/x", f, t, ex)
+                b.scalar(f"timeseries/image_error/{g}/y", f, t, ey)
+            for g, (up, ut) in r.control_rad_s.items():
+                b.scalar(f"timeseries/pid/{g}/pan", f, t, up)
+                b.scalar(f"timeseries/pid/{g}/tilt", f, t, ut)
+            for stage, ms in r.latency_ms.items():
+                b.scalar(f"timeseries/latency/{stage}", f, t, ms)
+            for key, n in r.dropped.items():
+                b.scalar(f"timeseries/dropped/{key}", f, t, n)
+            for cam, lost in r.lost.items():
+                b.scalar(f"timeseries/lost/{cam}", f, t, 1.0 if lost else 0.0)
+            res = np.asarray(r.triangulation_residual, float)
+            if res.size:
+                b.scalar("timeseries/triangulation_residual_mm", f, t, 1e3 * float(np.mean(res)))
+            if r.fit_rms_m is not None:
+                b.scalar("timeseries/fit_rms_mm", f, t, 1e3 * r.fit_rms_m)
+            b.scalar("timeseries/gated", f, t, 1.0 if r.gated else 0.0)
+            b.scalar("timeseries/publisher/dropped", f, t, self.stats.dropped)
+        b.send(self._rec)
+        f_last, t_last = int(items[-1][0].frame_index), int(items[-1][0].t_ns)
+        rec = self._rec
+        with self._lock():
+            rec.set_time(FRAME_TIMELINE, sequence=f_last)
+            rec.set_time(CAPTURE_TIMELINE, duration=np.timedelta64(t_last, "ns"))
+            while self._trail and self._trail[0][0] < t_last - int(self.trail_s * 1e9):
+                self._trail.popleft()
+            if len(self._trail) >= 2:
+                rec.log("world/tip_trail", rr.LineStrips3D([np.stack([p for _, p in self._trail])], colors=[[255, 160, 0]]))
+            if last_boom is not None and T_wc is not None:
+                fb, tb, r = last_boom
+                tip = r.tip_filtered_world_m if r.tip_filtered_world_m is not None else r.tip_world_m
+                if tip is not None:
+                    p_c = T_wc[:3, :3].T @ (np.asarray(tip, float) - T_wc[:3, 3])
+                    base = T_wc[:3, :3] @ np.array([0.0, 0.0, 0.0]) + T_wc[:3, 3]
+                    top = T_wc[:3, :3] @ np.array([0.0, 0.0, p_c[2]]) + T_wc[:3, 3]
+                    rec.set_time(FRAME_TIMELINE, sequence=fb)
+                    rec.set_time(CAPTURE_TIMELINE, duration=np.timedelta64(tb, "ns"))
+                    rec.log("world/boom", rr.LineStrips3D([np.stack([base, top, np.asarray(tip, float)])], colors=[[255, 220, 0]]))
+        self.stats.sent += len(items)
+        self.stats.batches += 1
+
+    def _send_images(self, final: bool) -> None:
+        import cv2
+        import rerun as rr
+
+        while True:
+            try:
+                f, t, frames, dets, rois = self._images.get_nowait()
+            except queue.Empty:
+                return
+            with self._lock():
+                self._rec.set_time(FRAME_TIMELINE, sequence=f)
+                self._rec.set_time(CAPTURE_TIMELINE, duration=np.timedelta64(t, "ns"))
+                for cam, fr in frames.items():
+                    img = getattr(fr, "image", fr)
+                    ok, buf = cv2.imencode(".jpg", np.asarray(img), [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
+                    if not ok:
+                        continue
+                    self._rec.log(f"world/{cam}/image", rr.EncodedImage(contents=buf.tobytes(), media_type="image/jpeg"))
+                    d = dets.get(cam)
+                    if d is not None:
+                        ids, corners = (d.ids, d.corners_px) if hasattr(d, "ids") else d
+                        ids = np.asarray(ids).ravel()
+                        self._rec.log(
+                            f"world/{cam}/image/detections",
+                            rr.LineStrips2D(_corner_strips(corners), class_ids=ids.astype(np.uint16), radii=1.5),
+                        )
+                    roi = rois.get(cam)
+                    if roi is not None:
+                        x, y, w, h = roi
+                        self._rec.log(f"world/{cam}/image/roi", rr.Boxes2D(mins=[x, y], sizes=[w, h], colors=[[0, 200, 255]]))
+            self.stats.images_sent += 1
