@@ -36,7 +36,8 @@ def exp_so3(w: np.ndarray) -> np.ndarray:
     small = th < 1e-8
     th_s = np.where(small, 1.0, th)
     a = np.where(small, 1.0 - th**2 / 6.0, np.sin(th_s) / th_s)
-    b = np.where(small, 0.5 - th**2 / 24.0, (1.0 - np.cos(th_s)) / th_s**2)
+    # (1 - cos θ) / θ² as 2 sin²(θ/2) / θ²: the direct form cancels catastrophically for small θ.
+    b = np.where(small, 0.5 - th**2 / 24.0, 0.5 * (np.sin(th_s / 2) / (th_s / 2)) ** 2)
     return np.eye(3) + a * W + b * (W @ W)
 
 
@@ -96,7 +97,8 @@ def exp_se3(xi: np.ndarray) -> np.ndarray:
     W = skew(w)
     small = th < 1e-8
     th_s = np.where(small, 1.0, th)
-    b = np.where(small, 0.5 - th**2 / 24.0, (1.0 - np.cos(th_s)) / th_s**2)
+    # (1 - cos θ) / θ² as 2 sin²(θ/2) / θ²: the direct form cancels catastrophically for small θ.
+    b = np.where(small, 0.5 - th**2 / 24.0, 0.5 * (np.sin(th_s / 2) / (th_s / 2)) ** 2)
     c = np.where(small, 1.0 / 6.0 - th**2 / 120.0, (th_s - np.sin(th_s)) / th_s**3)
     V = np.eye(3) + b * W + c * (W @ W)
     T = np.zeros(xi.shape[:-1] + (4, 4))
