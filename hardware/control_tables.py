@@ -172,7 +172,7 @@ def _base_fields() -> list[Field]:
            limit_low="-Current Limit", limit_high="Current Limit"),
         _f("Goal Velocity", 104, 4, "RW", R, 0, -1023, 1023, signed=True,
            limit_low="-Velocity Limit", limit_high="Velocity Limit"),
-        _f("Profile Acceleration", 108, 4, "RW", R, 0, 0, 32767),
+        _f("Profile Acceleration", 108, 4, "RW", R, 0, 0, 32767, limit_high="Acceleration Limit"),
         _f("Profile Velocity", 112, 4, "RW", R, 0, 0, 32767),
         # Goal Position: lo/hi are the extended-mode range; in position mode the position
         # limits apply (handled by the servo model, which knows the operating mode)

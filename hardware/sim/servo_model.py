@@ -291,11 +291,10 @@ class SimServo:
         v_lim = self._get("Velocity Limit") * TICKS_S_PER_VEL_UNIT
         pv = self._get("Profile Velocity") * TICKS_S_PER_VEL_UNIT
         v_max = v_lim if pv <= 0 else min(pv, v_lim)
-        a_lim = self._get("Acceleration Limit") * TICKS_S2_PER_ACC_UNIT
+        # 0 = infinite acceleration (rectangular profile); Acceleration Limit only bounds
+        # what may be written to Profile Acceleration
         pa = self._get("Profile Acceleration") * TICKS_S2_PER_ACC_UNIT
-        a_max = pa if pa > 0 else math.inf  # 0 = unlimited (rectangular profile)
-        if a_lim > 0:
-            a_max = min(a_max, a_lim)
+        a_max = pa if pa > 0 else math.inf
         segs = plan_trapezoid(p, v, goal_physical, v_max, a_max)
         self._plan_t0_ns = now
         self._segs = segs
@@ -344,7 +343,9 @@ class SimServo:
             cur = stall * (0.03 * math.copysign(1.0, v if v else a) + 0.1 * v / v_ref + 2e-6 * a)
         else:
             cur = 0.0
-        self._set_raw("Present Current", int(round(max(-stall, min(stall, cur)))))
+        # MX-28 calls this item Present Load; same address and size
+        self._table[ct.ADDR_PRESENT_CURRENT : ct.ADDR_PRESENT_CURRENT + 2] = p2.encode_value(
+            int(round(max(-stall, min(stall, cur)))), 2)
         self._set_raw("Present PWM", int(round(885 * max(-1.0, min(1.0, cur / stall * 3)))))
         moving = int(now < self._plan_end_ns or abs(vel_units) > self._get("Moving Threshold"))
         self._set_raw("Moving", moving)
