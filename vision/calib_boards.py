@@ -21,6 +21,7 @@ Everything here is pure computation on arrays: no file I/O.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -34,6 +35,8 @@ DEFAULT_SUBPIX_HALF_WIN_PX = 5
 # A window wider than about 0.4 of the corner spacing reaches the neighbouring corners and pulls
 # the estimate off (OpenCV's (11, 11) on a board with 22 px squares moves corners by up to 6 px).
 _MAX_WIN_FRACTION_OF_SPACING = 0.4
+# Longer image side above which the classic detector searches a shrunk copy first.
+MAX_DETECT_PX = 1000
 
 
 @dataclass(frozen=True)
@@ -155,6 +158,7 @@ class Chessboard:
         *,
         method: str = "classic",
         subpix_half_win_px: int = DEFAULT_SUBPIX_HALF_WIN_PX,
+        max_detect_px: int = MAX_DETECT_PX,
     ) -> np.ndarray | None:
         """Find all inner corners; ``None`` unless every corner is found.
 
@@ -167,6 +171,9 @@ class Chessboard:
             ``"sb"``: ``cv2.findChessboardCornersSB`` with ``CALIB_CB_ACCURACY`` (the
             sector-based detector, which refines corners itself).
         subpix_half_win_px : upper bound of the half window of ``cornerSubPix`` [px].
+        max_detect_px : "classic" searches for the grid in a copy shrunk to at most this many
+            pixels along its longer side (``findChessboardCorners`` takes ~1.5 s on a
+            1626x1236 frame, ~0.1 s at 1000 px), then refines at full resolution.
 
         Returns
         -------
@@ -175,8 +182,8 @@ class Chessboard:
         """
         gray = _gray(image)
         if method == "classic":
-            found, corners = cv2.findChessboardCorners(gray, self.pattern_size)
-            if not found:
+            corners = self._find_coarse(gray, max_detect_px)
+            if corners is None:
                 return None
             half = self._subpix_half_window(corners.reshape(-1, 2), subpix_half_win_px)
             corners = cv2.cornerSubPix(
@@ -200,6 +207,23 @@ class Chessboard:
         if corners is None:
             return None
         return BoardDetection(np.arange(self.n_corners), corners, self.object_points())
+
+    def _find_coarse(self, gray: np.ndarray, max_detect_px: int) -> np.ndarray | None:
+        scale = max(gray.shape) / float(max_detect_px) if max_detect_px else 1.0
+        if scale <= 1.0:
+            found, corners = cv2.findChessboardCorners(gray, self.pattern_size)
+            return corners if found else None
+        small = cv2.resize(gray, None, fx=1.0 / scale, fy=1.0 / scale, interpolation=cv2.INTER_AREA)
+        found, corners = cv2.findChessboardCorners(small, self.pattern_size)
+        if not found:
+            return None
+        fx = gray.shape[1] / small.shape[1]
+        fy = gray.shape[0] / small.shape[0]
+        # Pixel centres: u_full + 0.5 = (u_small + 0.5) * factor.
+        c = corners.reshape(-1, 2).astype(np.float64)
+        c[:, 0] = (c[:, 0] + 0.5) * fx - 0.5
+        c[:, 1] = (c[:, 1] + 0.5) * fy - 0.5
+        return c.astype(np.float32).reshape(-1, 1, 2)
 
     def _subpix_half_window(self, corners_px: np.ndarray, requested: int) -> int:
         grid = corners_px.reshape(self.rows, self.cols, 2)
@@ -232,12 +256,16 @@ class Chessboard:
 
     # ---------------------------------------------------------------- texture
     def targets(self, px_per_m: float = 4000.0) -> list:
-        """The printable pattern as one :class:`vision.render.PlanarTarget`.
+        """The printable pattern as one :class:`vision.render.PlanarTarget` (cached: the renderer
+        keys its texture pyramids on target identity).
 
         The texture has a one-square white margin around the ``(cols + 1) x (rows + 1)`` squares
         and an integer number of texture pixels per square (about ``square_m * px_per_m``), so
         every square edge falls on a texture pixel edge.
         """
+        return list(_cached_targets(self, float(px_per_m)))
+
+    def _make_targets(self, px_per_m: float) -> list:
         n = max(2, int(round(self.square_m * float(px_per_m))))
         sq_cols, sq_rows = self.cols + 1, self.rows + 1
         a, b = np.meshgrid(np.arange(sq_cols), np.arange(sq_rows))
@@ -358,11 +386,15 @@ class CharucoBoard:
         return self.detect(image, **kwargs)
 
     def targets(self, px_per_m: float = 4000.0) -> list:
-        """The printable board as one :class:`vision.render.PlanarTarget` (one-square white margin).
+        """The printable board as one :class:`vision.render.PlanarTarget` (one-square white margin;
+        cached like :meth:`Chessboard.targets`).
 
         ``cv2.aruco.CharucoBoard.generateImage`` draws it with an integer number of texture
         pixels per square, so chessboard corners fall exactly on texture pixel edges.
         """
+        return list(_cached_targets(self, float(px_per_m)))
+
+    def _make_targets(self, px_per_m: float) -> list:
         n = max(4, int(round(self.square_m * float(px_per_m))))
         size_px = ((self.cols + 2) * n, (self.rows + 2) * n)
         texture = self.cv_board().generateImage(size_px, marginSize=n, borderBits=1)
@@ -386,6 +418,11 @@ class CharucoBoard:
 
 
 CalibrationBoard = Chessboard | CharucoBoard
+
+
+@lru_cache(maxsize=32)
+def _cached_targets(board: CalibrationBoard, px_per_m: float) -> tuple:
+    return tuple(board._make_targets(px_per_m))
 
 
 def _require(d: dict, keys: tuple[str, ...], where: str) -> None:
