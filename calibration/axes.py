@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from calibration.bundle import GIMBAL, Bundle, GimbalState, Observations
+from calibration.bundle import GIMBAL, Bundle, GimbalState, Observations, to_camera_home_base
 from vision.camera import CameraModel
 from vision.errors import EstimationError
 from vision.gimbal import TICKS_PER_MOTOR_TURN, AxisModel, GimbalModel
@@ -194,7 +194,7 @@ def estimate_axes(camera: CameraModel, views: list[PatternView], patterns: list[
                   gear_ratio: tuple[float, float] = (3.0, 3.0), zero_ticks: tuple[float, float] | None = None,
                   limits_rad: tuple[tuple[float, float], tuple[float, float]] | None = None,
                   refine: bool = True, refine_intrinsics: bool = False, min_span_deg: float = 5.0,
-                  max_pnp_rms_px: float = 3.0) -> AxesResult:
+                  max_pnp_rms_px: float = 3.0, initial: GimbalModel | None = None) -> AxesResult:
     """Calibrate the pan and tilt axes of one gimbal (step 2).
 
     Parameters
@@ -204,6 +204,8 @@ def estimate_axes(camera: CameraModel, views: list[PatternView], patterns: list[
         (``sweep="tilt"``, pan constant) and optionally combined poses (``"grid"``).
     patterns : geometry of every pattern the views may contain (matched by marker id).
     zero_ticks : encoder readings that define home (θ = 0); default the middle of each sweep.
+    initial : start the bundle adjustment from this model (any base frame; its zero_ticks
+        define home) instead of the closed-form sweep fits, which are then only reported.
 
     Raises
     ------
@@ -245,28 +247,33 @@ def estimate_axes(camera: CameraModel, views: list[PatternView], patterns: list[
         zp = 0.5 * (sweeps["pan"][1].min() + sweeps["pan"][1].max())
         zt = 0.5 * (sweeps["tilt"][1].min() + sweeps["tilt"][1].max())
         zero_ticks = (float(np.round(zp)), float(np.round(zt)))
-    # --- tilt axis: fixed in the camera frame, expressed at the reference view
-    tf = sweeps["tilt"][2]
-    w_t, q_t = tf.omega_cam, tf.q_cam_m
-    s_t = 1
-    if w_t[0] < 0:  # orient along the camera's +x; the encoder sign absorbs the flip
-        w_t, s_t = -w_t, -1
-    lim = limits_rad or ((-np.pi, np.pi), (-np.pi, np.pi))
-    tilt = AxisModel(servo_ids[1], w_t, q_t, zero_ticks[1], s_t, gear_ratio[1], lim[1])
-    # --- pan axis seen at the pan sweep's tilt angle -> home
-    pf = sweeps["pan"][2]
-    sel_p = sweeps["pan"][0]
-    tilt_ticks_pan = np.median([views[used[j]].tilt_ticks for j in sel_p])
-    th_t0 = float(tilt.ticks_to_rad(tilt_ticks_pan))
-    S_p_cam = screw_axis(pf.omega_cam, pf.q_cam_m)
-    S_p = adjoint(exp_se3(tilt.screw * th_t0)) @ S_p_cam
-    w_p, v_p = S_p[:3], S_p[3:]
-    q_p = np.cross(w_p, v_p)
-    s_p = 1
-    if w_p[1] > 0:  # "up" = against the camera's y axis (y points down in OpenCV)
-        w_p, s_p = -w_p, -1
-    pan = AxisModel(servo_ids[0], w_p, q_p, zero_ticks[0], s_p, gear_ratio[0], lim[0])
-    model = GimbalModel(camera=gimbal, pan=pan, tilt=tilt)
+    if initial is None:
+        # --- tilt axis: fixed in the camera frame, expressed at the reference view
+        tf = sweeps["tilt"][2]
+        w_t, q_t = tf.omega_cam, tf.q_cam_m
+        s_t = 1
+        if w_t[0] < 0:  # orient along the camera's +x; the encoder sign absorbs the flip
+            w_t, s_t = -w_t, -1
+        lim = limits_rad or ((-np.pi, np.pi), (-np.pi, np.pi))
+        tilt = AxisModel(servo_ids[1], w_t, q_t, zero_ticks[1], s_t, gear_ratio[1], lim[1])
+        # --- pan axis seen at the pan sweep's tilt angle -> home
+        pf = sweeps["pan"][2]
+        sel_p = sweeps["pan"][0]
+        tilt_ticks_pan = np.median([views[used[j]].tilt_ticks for j in sel_p])
+        th_t0 = float(tilt.ticks_to_rad(tilt_ticks_pan))
+        S_p_cam = screw_axis(pf.omega_cam, pf.q_cam_m)
+        S_p = adjoint(exp_se3(tilt.screw * th_t0)) @ S_p_cam
+        w_p, v_p = S_p[:3], S_p[3:]
+        q_p = np.cross(w_p, v_p)
+        s_p = 1
+        if w_p[1] > 0:  # "up" = against the camera's y axis (y points down in OpenCV)
+            w_p, s_p = -w_p, -1
+        pan = AxisModel(servo_ids[0], w_p, q_p, zero_ticks[0], s_p, gear_ratio[0], lim[0])
+        model = GimbalModel(camera=gimbal, pan=pan, tilt=tilt)
+    else:
+        model = to_camera_home_base(initial)
+        model.camera = gimbal
+        tf, pf = sweeps["tilt"][2], sweeps["pan"][2]
     gear_check = {"pan": pf.rad_per_tick / nominal[0], "tilt": tf.rad_per_tick / nominal[1]}
     # --- pattern poses in the base frame from the frame nearest home of each pattern
     pattern_names = sorted({views[i].pattern for i in used})

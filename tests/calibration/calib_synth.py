@@ -164,3 +164,35 @@ def crane_points(T_world_crane, *, n=60, noise_m=0.001, rng=None, boom_deg=77.0,
     lift = np.stack([pivot_r + arm * np.cos(bb), np.zeros(n), pivot_h + arm * np.sin(bb)], 1)
     tr = lambda p: p @ T_world_crane[:3, :3].T + T_world_crane[:3, 3]  # noqa: E731
     return tr(slew) + rng.normal(0, noise_m, slew.shape), tr(lift) + rng.normal(0, noise_m, lift.shape)
+
+
+def board_views(cam: CameraModel, n: int = 12, noise_px: float = 0.2, rng=None):
+    """Chessboard-like views (11 x 8 inner corners, 60 mm) at varied tilts for the intrinsics."""
+    from calibration.refine import BoardView
+    from vision.transforms import look_at
+
+    rng = np.random.default_rng(0) if rng is None else rng
+    gx, gy = np.meshgrid(np.arange(11) * 0.06, np.arange(8) * 0.06)
+    P = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], 1) - [0.3, 0.21, 0]
+    out = []
+    while len(out) < n:
+        eye = np.array([rng.uniform(-0.6, 0.6), rng.uniform(-0.5, 0.5), -rng.uniform(1.1, 1.8)])
+        T_board_cam = look_at(eye, rng.uniform(-0.25, 0.25, 3) * [1, 1, 0], up=(0, -1, 0))
+        T_cam_board = np.linalg.inv(T_board_cam)
+        pc = P @ T_cam_board[:3, :3].T + T_cam_board[:3, 3]
+        uv = cam.project(pc)
+        if not np.all(cam.in_image(uv, 5)):
+            continue
+        out.append(BoardView(P, uv + rng.normal(0, noise_px, uv.shape), T_cam_board))
+    return out
+
+
+def perturbed_camera(cam: CameraModel, df=0.004, dc=(3.0, -2.0), dk1=0.01) -> CameraModel:
+    K = cam.K.copy()
+    K[0, 0] *= 1 + df
+    K[1, 1] *= 1 + df
+    K[0, 2] += dc[0]
+    K[1, 2] += dc[1]
+    d = cam.dist.copy()
+    d[0] += dk1
+    return CameraModel(K, d, cam.image_size)
