@@ -194,6 +194,9 @@ class SimCameraSource(FrameSource):
         self.replay_rate_hz = float(replay_rate_hz or s.frame_rate_hz)
 
     # -------------------------------------------------------------- thread
+    def _open(self) -> None:
+        _ = self.renderer  # build it in the caller's thread (~2 s) so the frame clock starts regular
+
     def _run(self) -> None:
         if self._prerendered is not None:
             self._run_replay()

@@ -310,6 +310,9 @@ class VirtualRig:
         return self
 
     def start_cameras(self) -> None:
+        # build every renderer first (~2 s each) so the cameras start together
+        for c in self.cameras.values():
+            _ = c.renderer
         for c in self.cameras.values():
             c.start()
 
