@@ -168,29 +168,32 @@ def detect_views(
     where = images if isinstance(images, str | Path) else f"{len(paths)} listed images"
     views: list[ViewObservation] = []
     rejected: list[RejectedView] = []
-    image_size: tuple[int, int] | None = None
-    iterator = paths
-    if progress:
-        from tqdm import tqdm
+    sizes: list[tuple[int, int]] = []
+    from tqdm import tqdm
 
-        iterator = tqdm(paths, desc="detecting board", unit="img", leave=False)
-    for path in iterator:
-        img = read_gray(path)
-        size = (img.shape[1], img.shape[0])
-        if image_size is None:
-            image_size = size
-        elif size != image_size:
-            raise InputError(
-                f"image '{path}' is {size[0]}x{size[1]} but the earlier images are "
-                f"{image_size[0]}x{image_size[1]}; one calibration needs one image size"
-            )
-        det = _detect(board, img, detector)
-        if det is None:
-            rejected.append(RejectedView(path, f"board {board.spec()} not found"))
-            continue
-        views.append(ViewObservation(path, det.ids, det.corners_px, det.object_points_m))
-    assert image_size is not None
-    return views, rejected, image_size, str(where)
+    # disable=None: a bar only when stderr is a terminal, so logs and error output stay clean.
+    with tqdm(paths, desc="detecting board", unit="img", leave=False,
+              disable=None if progress else True) as iterator:
+        for path in iterator:
+            _detect_one(path, board, detector, views, rejected, sizes)
+    return views, rejected, sizes[0], str(where)
+
+
+def _detect_one(path, board, detector, views, rejected, sizes) -> None:
+    img = read_gray(path)
+    size = (img.shape[1], img.shape[0])
+    if not sizes:
+        sizes.append(size)
+    elif size != sizes[0]:
+        raise InputError(
+            f"image '{path}' is {size[0]}x{size[1]} but the earlier images are "
+            f"{sizes[0][0]}x{sizes[0][1]}; one calibration needs one image size"
+        )
+    det = _detect(board, img, detector)
+    if det is None:
+        rejected.append(RejectedView(path, f"board {board.spec()} not found"))
+        return
+    views.append(ViewObservation(path, det.ids, det.corners_px, det.object_points_m))
 
 
 # ---------------------------------------------------------------------------------- solver
