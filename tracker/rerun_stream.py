@@ -92,7 +92,7 @@ def viewer_available() -> tuple[bool, str]:
     if not (exe.exists() or shutil.which("rerun")):
         return False, "the rerun viewer binary is not installed (pip install rerun-sdk provides `rerun`)"
     if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-        return False, "no display (DISPLAY and WAYLAND_DISPLAY are unset); use --serve or --record instead"
+        return False, "no display (DISPLAY and WAYLAND_DISPLAY are unset)"
     return True, ""
 
 
@@ -201,7 +201,7 @@ class RerunPublisher:
         if spawn:
             ok, why = viewer_available()
             if not ok:
-                raise InputError(f"cannot spawn a rerun viewer: {why}")
+                raise InputError(f"cannot spawn a rerun viewer: {why}; serve the stream or record it instead")
         self.spawn = bool(spawn)
         self.serve = serve
         self.record_path = Path(record_path) if record_path is not None else None
@@ -518,7 +518,8 @@ class RerunPublisher:
             for g, (up, ut) in r.control_rad_s.items():
                 b.scalar(f"timeseries/pid/{g}/pan", f, t, up)
                 b.scalar(f"timeseries/pid/{g}/tilt", f, t, ut)
-            for stage, ms in r.latency_ms.items():
+            # a copy: the loop may still be adding its last stages ("publish", "total") to the dict
+            for stage, ms in dict(r.latency_ms).items():
                 b.scalar(f"timeseries/latency/{stage}", f, t, ms)
             for key, n in r.dropped.items():
                 b.scalar(f"timeseries/dropped/{key}", f, t, n)

@@ -248,3 +248,50 @@ def test_reader_rejects_non_recordings(tmp_path):
         read_recording(bad)
     with pytest.raises(InputError, match="not found"):
         read_recording(tmp_path / "missing.rrd")
+
+
+# ---------------------------------------------------------------------- stereotrack replay
+def _cli(argv, capsys):
+    from stereotrack.cli import main
+
+    code = main(argv)
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def test_replay_dry_run_json(written, capsys):
+    import json
+
+    path, _, results, _, _, _ = written
+    code, out, _ = _cli(["replay", str(path), "--dry-run", "--json"], capsys)
+    assert code == 0
+    s = json.loads(out)
+    assert s["frames"] == len(results)
+    assert s["tip_samples"] == sum(r.tip_world_m is not None for r in results)
+    assert "world/tip" in s["entities"] and "world/cam1" in s["entities"]
+    assert s["duration_s"] == pytest.approx((results[-1].t_ns - results[0].t_ns) / 1e9)
+
+
+def test_replay_viewer_without_display_fails_in_one_line(written, capsys, monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    code, out, err = _cli(["replay", str(written[0])], capsys)
+    assert code == 2
+    assert err.startswith("stereotrack: error: cannot spawn a rerun viewer") and err.count("\n") == 1
+
+
+def test_replay_bad_file(tmp_path, capsys):
+    bad = tmp_path / "bad.rrd"
+    bad.write_text("not a recording")
+    code, _, err = _cli(["replay", str(bad), "--dry-run"], capsys)
+    assert code == 2 and "not a rerun recording" in err
+
+
+def test_replay_serve_prints_url(written, capsys):
+    import json
+
+    code, out, _ = _cli(["replay", str(written[0]), "--serve", "--port", "0", "--duration", "0.3", "--json"], capsys)
+    assert code == 0
+    s = json.loads(out)
+    assert s["url"].startswith("rerun+http://") and s["url"].endswith("/proxy")
+    assert s["frames"] == len(written[2])
