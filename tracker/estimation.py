@@ -128,12 +128,14 @@ class BoardModel:
     corners_board_m : (K, 4, 3) their corners in the board frame [m], OpenCV order.
     tip_point_m : (3,) the crane-tip point in the board frame [m].
     tracked_id : the id of the tracked marker (the seed's "lowest marker on the board").
+    dictionary : OpenCV dictionary name of its markers.
     """
 
     ids: np.ndarray
     corners_board_m: np.ndarray
     tip_point_m: np.ndarray
     tracked_id: int
+    dictionary: str = "DICT_4X4_250"
 
     @classmethod
     def from_board(cls, board) -> BoardModel:
@@ -149,7 +151,7 @@ class BoardModel:
         if tracked is None:
             tracked = int(ids[np.argmax(corners[:, :, 1].mean(axis=1))])
         return cls(ids=ids, corners_board_m=corners, tip_point_m=np.asarray(board.tip_point_m, float).reshape(3),
-                   tracked_id=int(tracked))
+                   tracked_id=int(tracked), dictionary=str(getattr(board, "dictionary", "DICT_4X4_250")))
 
     def corners_of(self, ids: np.ndarray) -> np.ndarray:
         idx = {int(i): k for k, i in enumerate(self.ids)}
@@ -324,3 +326,55 @@ def dead_band_error(uv_px: np.ndarray, set_point_px: tuple[float, float], dead_b
     e = np.asarray(uv_px, float).reshape(2) - np.asarray(set_point_px, float)
     band = np.asarray(dead_band_px, float)
     return np.sign(e) * np.maximum(np.abs(e) - band, 0.0)
+
+
+# ---------------------------------------------------------------------------- fast gimbal pose
+def _rot_about(omega: np.ndarray, theta: float) -> np.ndarray:
+    """Rodrigues rotation (3, 3) about the unit axis ``omega`` by ``theta`` [rad]."""
+    x, y, z = omega
+    c, s = math.cos(theta), math.sin(theta)
+    C = 1.0 - c
+    return np.array([
+        [c + x * x * C, x * y * C - z * s, x * z * C + y * s],
+        [y * x * C + z * s, c + y * y * C, y * z * C - x * s],
+        [z * x * C - y * s, z * y * C + x * s, c + z * z * C],
+    ])
+
+
+class FastGimbalModel:
+    """Drop-in for :class:`vision.gimbal.GimbalModel` with a scalar fast path for the pose.
+
+    The product of exponentials of two revolute joints, each a rotation by θ about the line
+    through ``q`` along ``ω``: ``exp([S]θ) = [[R, (I − R) q], [0, 1]]``. Same numbers as
+    ``GimbalModel.T_gimbal_cam`` (tested to 1e-12) at a fraction of the cost of the general
+    batched ``exp_se3`` (the loop evaluates poses a dozen times per stereo frame).
+    Every other attribute is the wrapped model's.
+    """
+
+    def __init__(self, model):
+        self._m = model
+        self._M = np.asarray(model.M_gimbal_cam, float)
+        self._T_wg = np.asarray(model.T_world_gimbal, float)
+        self._w = (np.asarray(model.pan.omega, float), np.asarray(model.tilt.omega, float))
+        self._q = (np.asarray(model.pan.q_m, float), np.asarray(model.tilt.q_m, float))
+
+    def __getattr__(self, name):
+        return getattr(self._m, name)
+
+    def T_gimbal_cam(self, pan_rad, tilt_rad) -> np.ndarray:
+        if np.ndim(pan_rad) or np.ndim(tilt_rad):
+            return self._m.T_gimbal_cam(pan_rad, tilt_rad)
+        R1 = _rot_about(self._w[0], float(pan_rad))
+        R2 = _rot_about(self._w[1], float(tilt_rad))
+        t1 = self._q[0] - R1 @ self._q[0]
+        t2 = self._q[1] - R2 @ self._q[1]
+        R12 = R1 @ R2
+        t12 = R1 @ t2 + t1
+        T = np.empty((4, 4))
+        T[:3, :3] = R12 @ self._M[:3, :3]
+        T[:3, 3] = R12 @ self._M[:3, 3] + t12
+        T[3] = (0.0, 0.0, 0.0, 1.0)
+        return T
+
+    def T_world_cam(self, pan_rad, tilt_rad) -> np.ndarray:
+        return self._T_wg @ self.T_gimbal_cam(pan_rad, tilt_rad)

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,6 +23,8 @@ from tracker.estimation import (
 )
 from vision.camera import CameraModel
 from vision.transforms import apply_T, exp_so3, invert_T, look_at, make_T
+
+sys.path.insert(0, str(Path(__file__).parent))  # loop_fakes, whatever the import mode
 
 
 def _board() -> BoardModel:
@@ -175,3 +179,17 @@ def test_dead_band_error_is_continuous():
     assert np.array_equal(dead_band_error([850, 640], sp, band), [0, 0])
     np.testing.assert_allclose(dead_band_error([950, 530], sp, band), [50, -20])
     np.testing.assert_allclose(dead_band_error([900.0 + 1e-9, 600], sp, band), [1e-9, 0], atol=1e-12)
+
+
+def test_fast_gimbal_pose_equals_the_model():
+    from loop_fakes import make_rig
+
+    from tracker.estimation import FastGimbalModel
+
+    rng = np.random.default_rng(16)
+    for m in make_rig().gimbals.values():
+        f = FastGimbalModel(m)
+        for pan, tilt in rng.uniform(-2, 2, (20, 2)):
+            np.testing.assert_allclose(f.T_world_cam(pan, tilt), m.T_world_cam(pan, tilt), atol=1e-12)
+            np.testing.assert_allclose(f.T_gimbal_cam(pan, tilt), m.T_gimbal_cam(pan, tilt), atol=1e-12)
+        assert f.pan is m.pan and f.camera == m.camera
