@@ -310,7 +310,7 @@ def build(*, seed=0, drop_probability=0.0, aim_error_deg=1.5, noise_px=0.2):
     board = make_board()
     scene = Scene(board)
     init = {}
-    for g, m in rig.gimbals.items():
+    for m in rig.gimbals.values():
         p, t = aim_angles(m, scene.tip_world_m(scene.t0_ns))
         init[m.pan.servo_id] = p + math.radians(aim_error_deg)
         init[m.tilt.servo_id] = t - math.radians(aim_error_deg)
