@@ -153,7 +153,10 @@ class Rig:
         boards = d.get("boards") or {}
         if not isinstance(boards, dict):
             raise InputError(f"{where}: boards: expected a mapping of board name to definition")
-        bus = {"port": None, "baudrate": 1_000_000, "protocol": 2.0, **(d.get("bus") or {})}
+        bus = d.get("bus") or {}
+        if not isinstance(bus, dict):
+            raise InputError(f"{where}: bus: expected a mapping with port, baudrate, protocol, got {bus!r}")
+        bus = {"port": None, "baudrate": 1_000_000, "protocol": 2.0, **bus}
         return cls(
             name=str(d.get("name", "rig")),
             provenance=str(d.get("provenance", "")),
@@ -182,4 +185,6 @@ class Rig:
             data = yaml.safe_load(path.read_text())
         except yaml.YAMLError as exc:
             raise InputError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
+        except UnicodeDecodeError:
+            raise InputError(f"{path}: not a text (YAML) file") from None
         return cls.from_dict(data, str(path))
