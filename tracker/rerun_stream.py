@@ -173,7 +173,9 @@ class RerunPublisher:
     connect_url : stream to an already running viewer/server at this gRPC url.
     image_every_n : log one in N calls of :meth:`publish_images` (decimation).
     max_queue : capacity of the result queue; a full queue drops the new result (counted).
-    batch_s : the worker sends what arrived within this time as one batch (viewer lag).
+    batch_s : the worker sends what arrived within this time as one batch (the viewer's lag).
+        Each entity costs ~0.3 ms per batch whatever its row count, so with ~40 entities a
+        0.2 s batch keeps the worker near 6 % of a core at any frame rate.
     trail_s : length of the tip trail [s].
     jpeg_quality : JPEG quality of the logged images.
     recording_id : rerun recording id (default: a random one); it becomes the catalog segment id.
@@ -190,7 +192,7 @@ class RerunPublisher:
         recording_id: str | None = None,
         image_every_n: int = 10,
         max_queue: int = 256,
-        batch_s: float = 0.1,
+        batch_s: float = 0.2,
         trail_s: float = 5.0,
         jpeg_quality: int = 75,
     ) -> None:
