@@ -106,7 +106,7 @@ class IntrinsicsResult:
             "board": self.board_spec,
             "views_used": len(self.views_used),
             "views_used_paths": list(self.views_used),
-            "per_view_rms_px": {p: float(e) for p, e in zip(self.views_used, self.per_view_rms_px, strict=True)},
+            "per_view_rms_px": [float(e) for e in self.per_view_rms_px],  # order of views_used_paths
             "std_intrinsics": self.std_intrinsics,
             "views_rejected": [{"path": r.path, "reason": r.reason} for r in self.views_rejected],
         }
