@@ -97,8 +97,10 @@ def board_items(board, T_cam_board: np.ndarray, px_per_m: float = 4000.0) -> lis
 # ---------------------------------------------------------------------------- caches
 _LOCK = threading.Lock()
 _GRID_CACHE: OrderedDict[tuple, tuple[np.ndarray, np.ndarray, tuple[float, float, float, float]]] = OrderedDict()
-_MIP_CACHE: OrderedDict[int, tuple[np.ndarray, list[np.ndarray]]] = OrderedDict()
+_MIP_CACHE: OrderedDict[int, tuple[np.ndarray, list]] = OrderedDict()
 _NOISE_CACHE: dict[int, np.ndarray] = {}
+_BG_CACHE: dict[tuple, np.ndarray] = {}
+_XY_CACHE: dict[tuple, np.ndarray] = {}
 _MAX_GRIDS = 8
 _MAX_MIPS = 256
 
@@ -135,8 +137,26 @@ def undistorted_grid(camera: CameraModel) -> tuple[np.ndarray, np.ndarray, tuple
     return entry
 
 
-def _mip_levels(texture: np.ndarray, level: int) -> list[np.ndarray]:
-    """The pyrDown chain of ``texture`` down to at least ``level`` (or to 1 px), cached by identity."""
+@dataclass(frozen=True)
+class _Level:
+    """One mip level: ``u_level = scale * u_0 + offset`` (same for v); sampled with ``interp``."""
+
+    texture: np.ndarray
+    scale: float
+    offset: float
+    interp: int
+
+
+def _next_level(lv: _Level) -> _Level:
+    # Gaussian pyramid: texel i of the new level is centred on old texel 2i. Its prefilter
+    # (sigma ~0.6 new texels) anti-aliases; bicubic sampling keeps a step edge's 50 % crossing
+    # within 0.01 texel (bilinear sampling of the same level: 0.05 texel; lossless 2x2 halving
+    # of hard edges sampled bilinearly aliases: 0.05 px RMS corner error, measured).
+    return _Level(cv2.pyrDown(lv.texture), lv.scale / 2, lv.offset / 2, cv2.INTER_CUBIC)
+
+
+def _mip_levels(texture: np.ndarray, level: int) -> list[_Level]:
+    """Mip levels of ``texture`` down to at least ``level`` (or to 1 px), cached by identity."""
     key = id(texture)
     with _LOCK:
         hit = _MIP_CACHE.get(key)
@@ -144,15 +164,18 @@ def _mip_levels(texture: np.ndarray, level: int) -> list[np.ndarray]:
             _MIP_CACHE.move_to_end(key)
             levels = hit[1]
         else:
-            levels = [texture]
-    while len(levels) <= level and min(levels[-1].shape) > 1:
-        levels = levels + [cv2.pyrDown(levels[-1])]
-    with _LOCK:
-        # The tuple keeps the texture alive, so its id cannot be reused while cached.
-        _MIP_CACHE[key] = (texture, levels)
-        _MIP_CACHE.move_to_end(key)
-        while len(_MIP_CACHE) > _MAX_MIPS:
-            _MIP_CACHE.popitem(last=False)
+            levels = [_Level(texture, 1.0, 0.0, cv2.INTER_CUBIC)]
+    grew = False
+    while len(levels) <= level and min(levels[-1].texture.shape) > 1:
+        levels = levels + [_next_level(levels[-1])]
+        grew = True
+    if grew or hit is None:
+        with _LOCK:
+            # The tuple keeps the texture alive, so its id cannot be reused while cached.
+            _MIP_CACHE[key] = (texture, levels)
+            _MIP_CACHE.move_to_end(key)
+            while len(_MIP_CACHE) > _MAX_MIPS:
+                _MIP_CACHE.popitem(last=False)
     return levels
 
 
@@ -172,7 +195,23 @@ def _noise_bank(n: int) -> np.ndarray:
         with _LOCK:
             _NOISE_CACHE.clear()  # one image size at a time is the normal case
             _NOISE_CACHE[n] = bank
+            _BG_CACHE.clear()
     return bank
+
+
+def _background_bank(n: int, background_dn: float, sigma_dn: float, sign: float) -> np.ndarray:
+    """``uint8(round(background + sign * sigma * bank))``: the finished background pixels of a frame."""
+    bank = _noise_bank(n)
+    key = (n, float(background_dn), float(sigma_dn), float(sign))
+    with _LOCK:
+        hit = _BG_CACHE.get(key)
+    if hit is None:
+        hit = cv2.addWeighted(bank, sign * sigma_dn, bank, 0.0, background_dn, dtype=cv2.CV_8U).ravel()
+        with _LOCK:
+            _BG_CACHE[key] = hit
+            while len(_BG_CACHE) > 4:
+                _BG_CACHE.pop(next(iter(_BG_CACHE)))
+    return hit
 
 
 # ---------------------------------------------------------------------------- geometry helpers
@@ -227,19 +266,26 @@ class Renderer:
     threads at once; use one per camera thread. Textures' mip chains are cached by identity,
     so pass the same :class:`PlanarTarget` objects frame after frame (boards cache theirs).
 
+    Cost: the background (with its noise) is a copy of a cached frame; only the boxes around
+    the targets are computed, so a frame costs ~1 ms plus ~25 ns per covered pixel.
+
     Examples
     --------
     >>> cam = CameraModel.from_fov(640, 480, 800.0)
-    >>> img = Renderer(cam).render([])        # doctest: +SKIP
+    >>> img = Renderer(cam).render([(target, T_cam_target)])     # doctest: +SKIP
     """
 
     def __init__(self, camera: CameraModel):
         self.camera = camera
-        self._a, self._b, self._box = undistorted_grid(camera)
+        a, b, self._box = undistorted_grid(camera)
+        self._xy = _interleaved(camera, a, b)
         w, h = camera.image_size
         self._canvas = np.empty((h, w), np.float32)
-        self._wbuf = np.empty((h, w), np.float32)
-        #: Per-render statistics of the last call (levels used, ROIs), for benchmarks and tests.
+        self._wbuf = np.zeros((h, w), np.float32)
+        self._canvas_bg: float | None = None
+        self._dirty: list[list[int]] = []
+        self._pending: list = []
+        #: Statistics of the last call (boxes drawn, mip levels used), for benchmarks and tests.
         self.last_info: dict = {}
 
     # ------------------------------------------------------------------ public
@@ -293,59 +339,95 @@ class Renderer:
             n_samples = max([len(m) for m in motion if m] or [1])
 
         gain = (white_dn - black_dn) / 255.0
-        bg_tex = (background_dn - black_dn) / gain
+        bg_tex = float(np.float32((background_dn - black_dn) / gain))
+        h, w = self._canvas.shape
         canvas = self._canvas
+        # Restore the background only where the last frame drew (a full fill costs ~1 ms).
+        if self._canvas_bg != bg_tex:
+            canvas.fill(bg_tex)
+            self._wbuf.fill(0.0)
+            self._canvas_bg = bg_tex
+        else:
+            for x0, y0, x1, y1 in self._dirty:
+                canvas[y0:y1, x0:x1] = bg_tex
+                self._wbuf[y0:y1, x0:x1] = 0.0
+        self._dirty = []
+
         boxes: list[list[int]] = []
         levels_used: list[int] = []
         acc = None
         for s in range(n_samples):
-            canvas.fill(bg_tex)
-            self._wbuf.fill(0.0)
+            drawn: list[list[int]] = []
+            self._pending: list = []
             for i, (target, _) in enumerate(items):
                 T = poses[i]
                 if motion is not None and motion[i]:
                     m = motion[i]
                     T = np.asarray(m[min(len(m) - 1, (s * len(m)) // n_samples)], dtype=float)
-                info = self._draw(target, T, canvas)
+                info = self._draw(target, T, canvas, drawn)
                 if info is not None:
-                    boxes.append(info[0])
+                    drawn.append(info[0])
                     levels_used.append(info[1])
+            boxes += drawn
             if n_samples > 1:
+                # Accumulate this sample's deviation from the background, then reset its boxes.
                 if acc is None:
-                    acc = canvas.copy()
-                else:
-                    cv2.add(acc, canvas, dst=acc)
+                    acc = np.full((h, w), bg_tex, np.float32)
+                for x0, y0, x1, y1 in _merge_boxes(drawn):
+                    acc[y0:y1, x0:x1] += canvas[y0:y1, x0:x1] - np.float32(bg_tex)
+                for x0, y0, x1, y1 in drawn:
+                    canvas[y0:y1, x0:x1] = bg_tex
+                    self._wbuf[y0:y1, x0:x1] = 0.0
         if acc is not None:
+            # acc = bg + sum(sample - bg) -> bg + mean(sample - bg).
+            for x0, y0, x1, y1 in _merge_boxes(boxes):
+                region = acc[y0:y1, x0:x1]
+                region -= np.float32(bg_tex)
+                region *= np.float32(1.0 / n_samples)
+                region += np.float32(bg_tex)
             canvas = acc
-            canvas *= np.float32(1.0 / n_samples)
 
-        if blur_sigma_px > 0 and boxes:
+        r = int(np.ceil(4 * blur_sigma_px)) + 1 if blur_sigma_px > 0 else 0
+        regions = _merge_boxes([[max(0, b[0] - r), max(0, b[1] - r), min(w, b[2] + r), min(h, b[3] + r)] for b in boxes])
+        if r:
             # The background is uniform, so only the neighbourhood of the targets needs blurring.
-            r = int(np.ceil(4 * blur_sigma_px)) + 1
-            h, w = canvas.shape
-            grown = [[max(0, b[0] - r), max(0, b[1] - r), min(w, b[2] + r), min(h, b[3] + r)] for b in boxes]
-            for x0, y0, x1, y1 in _merge_boxes(grown):
+            for x0, y0, x1, y1 in regions:
                 canvas[y0:y1, x0:x1] = cv2.GaussianBlur(
                     canvas[y0:y1, x0:x1], (0, 0), blur_sigma_px, borderType=cv2.BORDER_REPLICATE
                 )
+        if acc is None:
+            self._dirty = regions
 
-        h, w = canvas.shape
-        if noise_sigma_dn > 0:
-            if exact_noise:
-                noise = rng.standard_normal((h, w), dtype=np.float32)
-                sign = 1.0
-            else:
-                bank = _noise_bank(h * w)
-                off = int(rng.integers(0, len(bank) - h * w + 1))
-                noise = bank[off : off + h * w].reshape(h, w)
-                sign = 1.0 if rng.random() < 0.5 else -1.0
-            out = cv2.addWeighted(canvas, gain, noise, sign * noise_sigma_dn, black_dn, dtype=cv2.CV_8U)
+        n = h * w
+        if noise_sigma_dn > 0 and exact_noise:
+            noise = rng.standard_normal((h, w), dtype=np.float32)
+            out = cv2.addWeighted(canvas, gain, noise, noise_sigma_dn, black_dn, dtype=cv2.CV_8U)
+        elif noise_sigma_dn > 0:
+            bank = _noise_bank(n)
+            off = int(rng.integers(0, len(bank) - n + 1))
+            sign = 1.0 if rng.random() < 0.5 else -1.0
+            noise = bank[off : off + n].reshape(h, w)
+            out = _background_bank(n, background_dn, noise_sigma_dn, sign)[off : off + n].reshape(h, w).copy()
+            for x0, y0, x1, y1 in regions:
+                out[y0:y1, x0:x1] = cv2.addWeighted(
+                    canvas[y0:y1, x0:x1], gain, noise[y0:y1, x0:x1], sign * noise_sigma_dn, black_dn, dtype=cv2.CV_8U
+                )
         else:
-            out = cv2.addWeighted(canvas, gain, canvas, 0.0, black_dn, dtype=cv2.CV_8U)
+            out = np.full((h, w), np.clip(np.round(background_dn), 0, 255), np.uint8)
+            for x0, y0, x1, y1 in regions:
+                c = canvas[y0:y1, x0:x1]
+                out[y0:y1, x0:x1] = cv2.addWeighted(c, gain, c, 0.0, black_dn, dtype=cv2.CV_8U)
         self.last_info = {"boxes": boxes, "levels": levels_used, "samples": n_samples}
         return out
 
     # ------------------------------------------------------------------ internals
+    def _materialise(self, pending) -> None:
+        """Write the depth of an already drawn target into the depth buffer."""
+        (x0, y0, x1, y1), hrow, mask = pending
+        self._pending.remove(pending)
+        wz = cv2.transform(self._xy[y0:y1, x0:x1], hrow)
+        cv2.copyTo(wz, mask, self._wbuf[y0:y1, x0:x1])
+
     def _roi(self, corners_cam: np.ndarray) -> list[int] | None:
         """Pixel box [x0, y0, x1, y1) that contains the image of a quad given in the camera frame."""
         poly = _clip_polygon(corners_cam, 2, _Z_NEAR_M, True)
@@ -374,7 +456,7 @@ class Renderer:
             return None
         return [x0, y0, x1, y1]
 
-    def _draw(self, target: PlanarTarget, T_cam_target: np.ndarray, canvas: np.ndarray):
+    def _draw(self, target: PlanarTarget, T_cam_target: np.ndarray, canvas: np.ndarray, drawn: list[list[int]]):
         R, t = T_cam_target[:3, :3], T_cam_target[:3, 3]
         if float(R[:, 2] @ t) <= 0.0:
             return None  # the camera is on the +z side: it sees the back of the sheet
@@ -394,56 +476,58 @@ class Renderer:
             return None  # plane through the camera centre: seen edge-on
         rows, cols = target.texture.shape
         sx, sy = target.texel_m
-        S0 = np.array([[1 / sx, 0, -0.5], [0, 1 / sy, -0.5], [0, 0, 1.0]])
-        H0 = S0 @ Minv
+        H0 = np.array([[1 / sx, 0, -0.5], [0, 1 / sy, -0.5], [0, 0, 1.0]]) @ Minv
 
         # Mip level from the largest texture-px per image-px stretch at the visible outline.
         poly = _clip_polygon(corners_cam, 2, _Z_NEAR_M, True)
         ab = poly[:, :2] / poly[:, 2:3]
         hom = np.column_stack([ab, np.ones(len(ab))]) @ H0.T
-        wv = hom[:, 2]
-        uvt = hom[:, :2] / wv[:, None]
-        ratio = 0.0
-        f_px = np.sqrt(self.camera.fx * self.camera.fy)
-        for k in range(len(ab)):
-            J = (H0[:2, :2] - np.outer(uvt[k], H0[2, :2])) / wv[k]
-            ratio = max(ratio, float(np.linalg.svd(J, compute_uv=False)[0]) / f_px)
+        wv = hom[:, 2:3]
+        uvt = hom[:, :2] / wv
+        # d(u, v)/d(a, b) of the homography at each vertex: (H[:2,:2] - uv H[2,:2]) / w.
+        J = (H0[None, :2, :2] - uvt[:, :, None] * H0[None, 2:3, :2]) / wv[:, :, None]
+        ratio = float(np.linalg.svd(J, compute_uv=False)[:, 0].max()) / np.sqrt(self.camera.fx * self.camera.fy)
         level = max(0, int(np.ceil(np.log2(max(ratio, 1e-12) / MAX_TEXELS_PER_PIXEL))))
         levels = _mip_levels(target.texture, level)
-        level = min(level, len(levels) - 1)
-        tex = levels[level]
-        scale = 1.0 / (1 << level)
-        H = np.diag([scale, scale, 1.0]) @ H0
-        h = H.astype(np.float32)
+        lv = levels[min(level, len(levels) - 1)]
+        A = np.array([[lv.scale, 0, lv.offset], [0, lv.scale, lv.offset], [0, 0, 1.0]])
+        H = A @ H0
 
-        a = self._a[y0:y1, x0:x1]
-        b = self._b[y0:y1, x0:x1]
-        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            w = a * h[2, 0]
-            w += b * h[2, 1]
-            w += h[2, 2]
-            u = a * h[0, 0]
-            u += b * h[0, 1]
-            u += h[0, 2]
-            u /= w
-            v = a * h[1, 0]
-            v += b * h[1, 1]
-            v += h[1, 2]
-            v /= w
-            lo_u, hi_u = -0.5 * scale, (cols - 0.5) * scale
-            lo_v, hi_v = -0.5 * scale, (rows - 0.5) * scale
-            wbuf = self._wbuf[y0:y1, x0:x1]
-            # w = 1/depth: nearer surfaces have larger w; w <= 0 means the plane is behind.
-            mask = w > wbuf
-            mask &= u >= lo_u
-            mask &= u <= hi_u
-            mask &= v >= lo_v
-            mask &= v <= hi_v
-        if not mask.any():
+        xy = self._xy[y0:y1, x0:x1]
+        uv = cv2.perspectiveTransform(xy, H)
+        lo = -0.5 * lv.scale + lv.offset
+        mask = cv2.inRange(uv, (lo, lo), ((cols - 0.5) * lv.scale + lv.offset, (rows - 0.5) * lv.scale + lv.offset))
+        # w = 1/depth along the ray (a, b, 1): nearer surfaces have larger w; w <= 0 is behind.
+        # Depth is only tested (and the depth of earlier targets only materialised) where boxes
+        # overlap or the plane crosses the near plane; a lone board skips it.
+        wbuf = self._wbuf[y0:y1, x0:x1]
+        wz = None
+        overlaps = [p for p in self._pending if p[0][0] < x1 and x0 < p[0][2] and p[0][1] < y1 and y0 < p[0][3]]
+        overlaps_any = overlaps or any(b[0] < x1 and x0 < b[2] and b[1] < y1 and y0 < b[3] for b in drawn)
+        if overlaps_any or corners_cam[:, 2].min() <= _Z_NEAR_M:
+            for p in overlaps:
+                self._materialise(p)
+            wz = cv2.transform(xy, H0[2:3])
+            cv2.bitwise_and(mask, cv2.compare(wz, wbuf, cv2.CMP_GT), dst=mask)
+        if not cv2.countNonZero(mask):
             return None
-        np.copyto(u, np.float32(-10.0), where=~mask)
-        np.copyto(v, np.float32(-10.0), where=~mask)
-        sampled = cv2.remap(tex, u, v, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
-        np.copyto(canvas[y0:y1, x0:x1], sampled, where=mask)
-        np.copyto(wbuf, w, where=mask)
+        sampled = cv2.remap(lv.texture, uv, None, lv.interp, borderMode=cv2.BORDER_REPLICATE)
+        cv2.accumulateWeighted(sampled, canvas[y0:y1, x0:x1], 1.0, mask=mask)
+        if wz is not None:
+            cv2.copyTo(wz, mask, wbuf)
+        else:
+            self._pending.append((box, H0[2:3].copy(), mask))
         return box, level
+
+
+def _interleaved(camera: CameraModel, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    key = _camera_key(camera)
+    with _LOCK:
+        hit = _XY_CACHE.get(key)
+    if hit is None:
+        hit = np.ascontiguousarray(np.stack([a, b], -1))
+        with _LOCK:
+            _XY_CACHE[key] = hit
+            while len(_XY_CACHE) > _MAX_GRIDS:
+                _XY_CACHE.pop(next(iter(_XY_CACHE)))
+    return hit

@@ -1,0 +1,227 @@
+"""Coded-marker detection (ArUco / AprilTag) on a full frame or inside a region of interest.
+
+Built on ``cv2.aruco.ArucoDetector`` (OpenCV 5.1). Corners come in OpenCV's order (top-left,
+top-right, bottom-right, bottom-left of the marker as printed, clockwise in the image) and
+OpenCV's pixel convention ((0, 0) = centre of the top-left pixel), always in FULL-image pixels,
+also when a region of interest was searched.
+
+Sub-pixel refinement (``refine=``):
+
+* ``"subpix"`` (default): OpenCV's CORNER_REFINE_SUBPIX (``cv2.cornerSubPix`` on each corner)
+  with the window, iteration count and accuracy tuned on rendered frames (see
+  :data:`SUBPIX_TUNING` and ``stereotrack bench detect``).
+* ``"contour"``: CORNER_REFINE_CONTOUR (lines fitted to the marker contour pixels).
+* ``"apriltag"``: CORNER_REFINE_APRILTAG (AprilTag's quad fitting).
+* ``"none"``: the polygon corners of the thresholded contour (biased by about half a pixel).
+
+Dictionaries: any OpenCV predefined name (``DICT_4X4_250``, ``DICT_APRILTAG_36h11``, ...) or a
+custom dictionary in OpenCV's YAML format (``nmarkers``, ``markersize``, ``maxCorrectionBits``,
+``marker_0: "0101..."``...), passed as text to :func:`dictionary_from_yaml` (this package does
+no file I/O; the command line reads the file).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from vision.errors import InputError
+
+#: OpenCV's predefined dictionaries by name (both AprilTag spellings OpenCV exports).
+PREDEFINED_DICTIONARIES: dict[str, int] = {
+    name: getattr(cv2.aruco, name) for name in sorted(dir(cv2.aruco)) if name.startswith("DICT_")
+}
+
+REFINE_METHODS: dict[str, int] = {
+    "none": cv2.aruco.CORNER_REFINE_NONE,
+    "subpix": cv2.aruco.CORNER_REFINE_SUBPIX,
+    "contour": cv2.aruco.CORNER_REFINE_CONTOUR,
+    "apriltag": cv2.aruco.CORNER_REFINE_APRILTAG,
+}
+
+#: DetectorParameters used with ``refine="subpix"`` unless overridden by ``**tuning``.
+#: Chosen with ``stereotrack bench detect --sweep`` on rendered 4-6 m crane-tip-board frames
+#: (noise 2 DN, blur 0.7 px).
+#: The window half-size is min(cornerRefinementWinSize, relative * module px): a window of
+#: about one module (cell) reaches 0.16 px RMS; OpenCV's default (4, 0.3) gives 0.27 px, and
+#: windows wider than a module pull towards the inner cells (0.36 px at 11 px / 1.5 modules).
+SUBPIX_TUNING: dict[str, float | int] = {
+    "cornerRefinementWinSize": 9,
+    "relativeCornerRefinmentWinSize": 0.8,
+    "cornerRefinementMaxIterations": 50,
+    "cornerRefinementMinAccuracy": 0.01,
+}
+
+
+def get_dictionary(spec: str | cv2.aruco.Dictionary) -> cv2.aruco.Dictionary:
+    """An ArUco dictionary from an OpenCV predefined name (or a Dictionary, returned as is)."""
+    if isinstance(spec, cv2.aruco.Dictionary):
+        return spec
+    if not isinstance(spec, str) or spec not in PREDEFINED_DICTIONARIES:
+        names = ", ".join(PREDEFINED_DICTIONARIES)
+        raise InputError(f"unknown marker dictionary {spec!r}; valid names: {names} (or an OpenCV dictionary YAML file)")
+    return cv2.aruco.getPredefinedDictionary(PREDEFINED_DICTIONARIES[spec])
+
+
+def dictionary_from_yaml(text: str, where: str = "dictionary") -> cv2.aruco.Dictionary:
+    """A custom dictionary from OpenCV's YAML text (what ``Dictionary.writeDictionary`` writes)."""
+    try:
+        fs = cv2.FileStorage(text, cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY)
+    except cv2.error as exc:
+        raise InputError(f"{where}: not an OpenCV YAML/XML file ({str(exc).strip().splitlines()[-1]})") from None
+    root = fs.root()
+    for key in ("nmarkers", "markersize"):
+        if root.getNode(key).empty():
+            raise InputError(f"{where}: missing field '{key}' of an OpenCV marker dictionary")
+    n = int(root.getNode("nmarkers").real())
+    size = int(root.getNode("markersize").real())
+    for i in range(n):
+        bits = root.getNode(f"marker_{i}").string()
+        if len(bits) != size * size or set(bits) - {"0", "1"}:
+            raise InputError(f"{where}: marker_{i} must be a string of {size * size} '0'/'1' characters, got {bits!r}")
+    d = cv2.aruco.Dictionary()
+    try:
+        ok = d.readDictionary(root)
+    except cv2.error as exc:
+        raise InputError(f"{where}: cannot read marker dictionary ({str(exc).strip().splitlines()[-1]})") from None
+    if not ok or d.bytesList is None or d.bytesList.shape[0] != n:
+        raise InputError(f"{where}: cannot read marker dictionary")
+    return d
+
+
+def dictionary_size(d: cv2.aruco.Dictionary) -> int:
+    """Number of markers in a dictionary."""
+    return int(d.bytesList.shape[0])
+
+
+def marker_cells(dictionary: str | cv2.aruco.Dictionary, marker_id: int) -> np.ndarray:
+    """The printed cell pattern of one marker: (n + 2, n + 2) bool, True = black, with the 1-cell black border."""
+    d = get_dictionary(dictionary)
+    if not 0 <= int(marker_id) < dictionary_size(d):
+        raise InputError(f"marker id {marker_id} is not in the dictionary (ids 0..{dictionary_size(d) - 1})")
+    n = d.markerSize + 2
+    return d.generateImageMarker(int(marker_id), n, borderBits=1) == 0
+
+
+@dataclass(frozen=True, eq=False)
+class MarkerDetection:
+    """Markers found in one image.
+
+    Attributes
+    ----------
+    ids : (M,) int marker ids.
+    corners_px : (M, 4, 2) float64, OpenCV corner order and pixel convention, full-image pixels.
+    """
+
+    ids: np.ndarray
+    corners_px: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def corners_of(self, marker_id: int) -> np.ndarray | None:
+        """(4, 2) corners of ``marker_id`` (the first if it was found twice), or None."""
+        hit = np.flatnonzero(self.ids == marker_id)
+        return None if len(hit) == 0 else self.corners_px[hit[0]]
+
+    def to_dict(self) -> dict:
+        return {"markers": [{"id": int(i), "corners": c.tolist()} for i, c in zip(self.ids, self.corners_px, strict=True)]}
+
+    @staticmethod
+    def empty() -> MarkerDetection:
+        return MarkerDetection(np.zeros(0, int), np.zeros((0, 4, 2)))
+
+
+def _gray(image: np.ndarray) -> np.ndarray:
+    img = np.asarray(image)
+    if img.ndim == 3 and img.shape[2] == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    elif img.ndim == 3 and img.shape[2] == 4:
+        img = cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY)
+    elif img.ndim == 3 and img.shape[2] == 1:
+        img = img[:, :, 0]
+    if img.ndim != 2:
+        raise InputError(f"image must be (rows, cols) grey or (rows, cols, 3) BGR, got shape {img.shape}")
+    if img.dtype != np.uint8:
+        if img.dtype == np.uint16:
+            img = (img >> 8).astype(np.uint8)
+        else:
+            raise InputError(f"image must be uint8 (or uint16), got {img.dtype}")
+    return img
+
+
+class MarkerDetector:
+    """ArUco/AprilTag detection with tuned sub-pixel corner refinement.
+
+    Parameters
+    ----------
+    dictionary : OpenCV predefined dictionary name, or a ``cv2.aruco.Dictionary``
+        (e.g. from :func:`dictionary_from_yaml`).
+    refine : one of :data:`REFINE_METHODS` (``"subpix"``, ``"contour"``, ``"apriltag"``, ``"none"``).
+    **tuning : any ``cv2.aruco.DetectorParameters`` field, e.g. ``cornerRefinementWinSize=5``.
+
+    Examples
+    --------
+    >>> det = MarkerDetector("DICT_4X4_250")
+    >>> found = det.detect(image, roi=(400, 300, 300, 300))      # doctest: +SKIP
+    >>> found.ids, found.corners_px.shape                           # doctest: +SKIP
+    """
+
+    def __init__(self, dictionary: str | cv2.aruco.Dictionary = "DICT_4X4_250", refine: str = "subpix", **tuning):
+        if refine not in REFINE_METHODS:
+            raise InputError(f"unknown corner refinement {refine!r}; valid: {', '.join(REFINE_METHODS)}")
+        self.dictionary = get_dictionary(dictionary)
+        self.dictionary_name = dictionary if isinstance(dictionary, str) else "custom"
+        self.refine = refine
+        params = cv2.aruco.DetectorParameters()
+        params.cornerRefinementMethod = REFINE_METHODS[refine]
+        settings = dict(SUBPIX_TUNING) if refine == "subpix" else {}
+        settings.update(tuning)
+        for key, value in settings.items():
+            if key.startswith("_") or not hasattr(params, key) or callable(getattr(params, key)):
+                valid = ", ".join(a for a in dir(params) if not a.startswith("_") and not callable(getattr(params, a)))
+                raise InputError(f"unknown detector parameter {key!r}; valid: {valid}")
+            try:
+                setattr(params, key, type(getattr(params, key))(value))
+            except (TypeError, ValueError) as exc:
+                raise InputError(f"detector parameter {key}={value!r}: {exc}") from None
+        self.params = params
+        self._detector = cv2.aruco.ArucoDetector(self.dictionary, params)
+
+    def detect(self, image: np.ndarray, roi: tuple[int, int, int, int] | None = None) -> MarkerDetection:
+        """Find markers in ``image`` (uint8 grey or BGR), optionally only inside ``roi``.
+
+        Parameters
+        ----------
+        image : (rows, cols) uint8 (or BGR, converted).
+        roi : (x, y, w, h) [px], clipped to the image; corners are still returned in full-image
+            pixels. An empty region gives no detections.
+
+        Returns
+        -------
+        MarkerDetection, sorted by id.
+        """
+        img = _gray(image)
+        x0 = y0 = 0
+        if roi is not None:
+            try:
+                x, y, w, h = (int(round(float(v))) for v in roi)
+            except (TypeError, ValueError):
+                raise InputError(f"roi must be (x, y, w, h), got {roi!r}") from None
+            rows, cols = img.shape
+            x0, y0 = max(0, x), max(0, y)
+            x1, y1 = min(cols, x + w), min(rows, y + h)
+            if x1 - x0 < 8 or y1 - y0 < 8:
+                return MarkerDetection.empty()
+            img = img[y0:y1, x0:x1]
+        corners, ids, _ = self._detector.detectMarkers(np.ascontiguousarray(img))
+        if ids is None or len(ids) == 0:
+            return MarkerDetection.empty()
+        ids = np.asarray(ids, dtype=int).ravel()
+        c = np.asarray(corners, dtype=float).reshape(-1, 4, 2)
+        c[..., 0] += x0
+        c[..., 1] += y0
+        order = np.argsort(ids, kind="stable")
+        return MarkerDetection(ids[order], c[order])
