@@ -111,7 +111,7 @@ crane:
   #   radius(b) = pivot_radius + arm_length * cos(b - arm_angle_offset)
   #   height(b) = pivot_height + arm_length * sin(b - arm_angle_offset)
   base:                            # T_world_crane: origin on the slewing axis at the floor, z = axis
-    position_m: [0.0, -2.5, 0.0]
+    position_m: [0.0, -2.7, 0.0]
     rotvec_deg: [0.25, -0.15, 90.0]   # crane x (boom at slew 0) = world +y; slewing axis ~0.3 deg off vertical
   pivot_radius_m: -0.2402
   pivot_height_m: 2.6

@@ -168,12 +168,16 @@ def test_gimbal_against_the_simulated_bus():
             pair = GimbalPair(bus, rig.gimbals)
             targets = {"gimbal0": (0.3, 0.1), "gimbal1": (-0.25, 0.2)}
             goals = pair.command(targets)
-            deadline = time.monotonic() + 10
+            deadline = time.monotonic() + 15
             while time.monotonic() < deadline:
                 states = pair.read()
-                if all(abs(states[g].pan_ticks - goals[rig.gimbals[g].pan.servo_id]) <= 1 for g in targets):
+                ticks = {rig.gimbals[g].pan.servo_id: states[g].pan_ticks for g in targets}
+                ticks |= {rig.gimbals[g].tilt.servo_id: states[g].tilt_ticks for g in targets}
+                if all(abs(ticks[i] - goals[i]) <= 1 for i in goals):
                     break
                 time.sleep(0.05)
+            time.sleep(0.05)
+            states = pair.read()
             for g, (pan, tilt) in targets.items():
                 s = states[g]
                 tick = 2 * np.pi / 12288

@@ -1,0 +1,147 @@
+"""The virtual rig: the shipped imperfections, the truth rig file, and a live run in which both
+cameras see the tip board where the truth says it is, with the truth saved and read back."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+import pytest
+
+from hardware.rig import Rig
+from hardware.sim.truth import load_truth
+from hardware.sim.virtual_rig import DEFAULT, VirtualRig, load_config
+from stereotrack.cli import main as cli_main
+from vision.transforms import invert_T
+
+
+@pytest.fixture(scope="module")
+def config():
+    return load_config(DEFAULT)
+
+
+def test_shipped_yaml_states_every_imperfection(config):
+    cd = config["camera_defaults"]
+    assert cd["noise_sigma_dn"] >= 2 and cd["blur_sigma_px"] >= 0.7
+    assert cd["timestamp_jitter_ms"] >= 0.5 and cd["frame_rate_hz"] == 30.0 and cd["exposure_ms"] > 0
+    sd = config["servo_defaults"]
+    assert sd["gear_ratio"] == 3.0 and sd["backlash_deg"] >= 0.02
+    assert sd["profile_velocity"] > 0 and sd["profile_acceleration"] > 0
+    assert config["bus"]["reply_latency_ms"] > 0
+    cams = config["cameras"]
+    for c in cams.values():
+        assert c["image_size"] == [1626, 1236]
+        assert c["focal_length_mm"] / (c["pixel_pitch_um"] * 1e-3) == pytest.approx(2727.3, abs=0.1)
+        assert c["fx"] == pytest.approx(2727, rel=0.005)
+        assert -0.12 < c["dist"][0] < -0.08 and c["dist"][1] != 0 and c["dist"][2] != 0 and c["dist"][3] != 0
+        assert 1.0 < np.hypot(c["cx"] - 812.5, c["cy"] - 617.5) < 10.0
+    assert cams["cam0"]["fx"] != cams["cam1"]["fx"] and cams["cam0"]["dist"] != cams["cam1"]["dist"]
+
+
+def test_built_rig_geometry(config):
+    vr = VirtualRig(config, boards={})
+    g0, g1 = (vr.gimbals[k].model for k in ("gimbal0", "gimbal1"))
+    base = np.linalg.norm(g0.T_world_gimbal[:3, 3] - g1.T_world_gimbal[:3, 3])
+    assert base == pytest.approx(4.0, abs=0.2)
+    assert sorted(vr.servos) == [1, 2, 3, 4]
+    assert (g0.pan.servo_id, g0.tilt.servo_id, g1.pan.servo_id, g1.tilt.servo_id) == (1, 2, 3, 4)
+    assert vr.servos[1].spec.model_number == 311 and vr.servos[2].spec.model_number == 30  # MX-64 pan, MX-28 tilt
+    # the tip is 4-6.5 m from the cameras over the crane's scripted sweep
+    for slew in np.deg2rad([-60, 0, 60]):
+        vr.crane.set_state(slew, np.deg2rad(77))
+        tip = vr.truth_tip_world_m()
+        d = [np.linalg.norm(tip - g.T_world_gimbal[:3, 3]) for g in (g0, g1)]
+        assert 3.0 < min(d) and max(d) < 6.5
+    # same seed -> same hidden zeros (the exported truth rig stays valid across runs)
+    vr2 = VirtualRig(config, boards={})
+    assert vr2.gimbals["gimbal1"].model.tilt.zero_ticks == g1.tilt.zero_ticks
+
+
+def test_export_rig_command(tmp_path, capsys):
+    out = tmp_path / "truth_rig.yaml"
+    assert cli_main(["sim", "export-rig", "--out", str(out), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["provenance"] == "simulator-truth"
+    rig = Rig.load(out)
+    assert rig.provenance == "simulator-truth" and sorted(rig.gimbals) == ["gimbal0", "gimbal1"]
+    assert rig.T_world_crane is not None and "tip_board" in rig.boards
+    vr = VirtualRig.from_yaml()
+    for k, tg in vr.gimbals.items():
+        assert rig.gimbals[k].pan.zero_ticks == pytest.approx(tg.model.pan.zero_ticks)
+        assert np.allclose(rig.gimbals[k].M_gimbal_cam, tg.model.M_gimbal_cam)
+    assert np.allclose(rig.cameras["cam1"].K, vr.true_cameras["cam1"].K)
+
+
+def test_live_run_tip_board_seen_where_the_truth_says(tmp_path):
+    dxl = pytest.importorskip("hardware.dynamixel")
+    from stereotrack.commands.sim import point_gimbals_from_truth
+    from vision.markers import MarkerDetector
+
+    vr = VirtualRig.from_yaml()
+    vr.crane.set_state(np.deg2rad(10.0), np.deg2rad(77.0))
+    vr.start(cameras=False, motion=False)
+    try:
+        with dxl.DynamixelBus(vr.port, vr.bus_baudrate) as bus:
+            point_gimbals_from_truth(vr, bus, vr.truth_tip_world_m())
+            t_settled = time.monotonic_ns()
+            vr.start_cameras()
+            frames = {}
+            deadline = time.monotonic() + 30
+            while len(frames) < 2 and time.monotonic() < deadline:
+                for name, src in vr.cameras.items():
+                    f = src.read(timeout_s=0.2)
+                    if f is not None and f.t_exposure_ns > t_settled and name not in frames:
+                        frames[name] = f
+            assert sorted(frames) == ["cam0", "cam1"], {k: c.stats for k, c in vr.cameras.items()}
+            # a few more frames so the truth has a sequence
+            for src in vr.cameras.values():
+                for _ in range(3):
+                    src.read(timeout_s=1.0)
+    finally:
+        vr.stop()
+    board = vr.boards["tip_board"]
+    det = MarkerDetector(board.dictionary)
+    for name, f in frames.items():
+        d = det.detect(f.image)
+        assert sorted(int(i) for i in d.ids) == sorted(board.marker_ids), name
+        side = np.mean([np.linalg.norm(np.roll(c, -1, 0) - c, axis=1).mean() for c in d.corners_px])
+        assert 40 < side < 80, f"{name}: markers {side:.0f} px"
+        # the truth of this very frame reprojects onto the detected corners
+        ft = vr.truth.frame(name, f.seq)
+        assert ft is not None and ft.t_stamp_ns == f.t_exposure_ns
+        assert abs(ft.t_true_ns - f.t_exposure_ns) < 5e6
+        cam = vr.true_cameras[name]
+        T_cam_board = invert_T(ft.T_world_cam) @ ft.T_world_board
+        ids, corners = board.all_corners()
+        pred = {int(i): cam.project_world(T_cam_board, c) for i, c in zip(ids, corners, strict=True)}
+        err = np.concatenate([d.corners_px[k] - pred[int(i)] for k, i in enumerate(d.ids)])
+        assert np.sqrt(np.mean(err**2)) < 0.5, f"{name}: corner RMS {np.sqrt(np.mean(err**2)):.2f} px"
+        assert np.allclose(ft.tip_world_m, vr.truth_tip_world_m(ft.t_true_ns))
+        assert np.allclose(ft.T_world_cam, vr.sim_camera_pose(name, ft.t_true_ns), atol=1e-12)
+
+    npz, js = vr.save_truth(tmp_path / "run1" / "truth")
+    arrays, meta = load_truth(tmp_path / "run1" / "truth")
+    n = len(arrays["seq"])
+    assert n >= 4 and arrays["T_world_cam"].shape == (n, 4, 4) and arrays["tip_world_m"].shape == (n, 3)
+    assert set(arrays["camera"]) == {"cam0", "cam1"}
+    for cam in ("cam0", "cam1"):
+        sel = arrays["camera"] == cam
+        assert np.all(np.diff(arrays["seq"][sel]) > 0) and np.all(np.diff(arrays["t_true_ns"][sel]) > 0)
+    assert meta["rig"]["provenance"] == "simulator-truth" and meta["frames"] == n
+    assert Rig.from_dict(meta["rig"]).gimbals["gimbal0"].pan.servo_id == 1
+
+
+def test_scripted_slew_moves_the_tip(config):
+    vr = VirtualRig(config, boards={})
+    vr.start(cameras=False)
+    try:
+        t0 = vr.crane.motion.t0_ns
+        a = vr.crane.state(t0 + int(5e9)).slew_rad
+        b = vr.crane.state(t0 + int(10e9)).slew_rad
+        assert np.rad2deg(a) == pytest.approx(30.0, abs=3.0) and np.rad2deg(b) == pytest.approx(60.0, abs=1e-6)
+        p = vr.truth_tip_world_m(t0 + int(10e9)) - vr.truth_tip_world_m(t0)
+        # 60 deg of slew at 3.83 m: a chord of 3.83 m
+        assert np.linalg.norm(p) == pytest.approx(3.83, abs=0.02)
+    finally:
+        vr.stop()
