@@ -24,6 +24,7 @@ and the closed-loop step response (:func:`control.step_info`).
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -378,6 +379,32 @@ class ServoAxisPlant:
         return servo * np.exp(-s * self.total_delay_s) / s
 
 
+def discrete_loop(gains: ControlGains, plant: ServoAxisPlant):
+    """The loop gain as the tracker actually runs it: sampled at the frame rate, servo and goal
+    integrator through a zero-order hold, the loop delay as whole samples (rounded up), and the
+    PID exactly as :class:`PID` computes it (forward-Euler integral, filtered backward
+    difference derivative)."""
+    import control as ct
+
+    Ts = plant.sample_period_s
+    tau = plant.servo_time_constant_s
+    if plant.servo_damping is None:
+        servo = ct.tf([1.0], [tau, 1.0])
+    else:
+        wn = 1.0 / tau
+        servo = ct.tf([wn**2], [1.0, 2 * plant.servo_damping * wn, wn**2])
+    Pd = ct.c2d(ct.tf([1.0], [1.0, 0.0]) * servo, Ts, method="zoh")
+    n = int(math.ceil(plant.loop_delay_s / Ts - 1e-9))
+    z = ct.tf([1.0, 0.0], [1.0], Ts)
+    Cd = gains.kp + gains.ki * Ts / (z - 1)
+    if gains.kd:
+        a = Ts / (gains.derivative_filter_s + Ts)
+        # D[k] = D[k-1] + a (e[k]-e[k-1])/Ts - a D[k-1]  ->  a (z-1) / (Ts (z - (1-a)))
+        Cd = Cd + gains.kd * a * (z - 1) / (Ts * (z - (1 - a)))
+    delay = ct.tf([1.0], [1.0] + [0.0] * n, Ts) if n else 1
+    return Cd * Pd * delay
+
+
 def controller_tf(gains: ControlGains):
     """C(s) = kp + ki/s + kd·s/(Tf·s + 1) as a python-control transfer function."""
     import control as ct
@@ -435,20 +462,22 @@ def design_gains(
     for _ in range(50):
         _, kp = _pi_phase_margin(plant, wc, integral_ratio)
         gains = ControlGains(kp=kp, ki=kp * wc / integral_ratio, kd=0.0, max_rate_rad_s=plant.max_velocity_rad_s)
-        if margins(gains, plant, step=False)["phase_margin_deg"] >= target_phase_margin_deg:
+        if margins(gains, plant, step=False, sampled=False)["phase_margin_deg"] >= target_phase_margin_deg:
             return gains
         wc *= 0.98  # Padé model slightly more pessimistic than the exact delay: back off
     return gains
 
 
-def margins(gains: ControlGains, plant: ServoAxisPlant | None = None, *, step: bool = True) -> dict:
+def margins(gains: ControlGains, plant: ServoAxisPlant | None = None, *, step: bool = True,
+            sampled: bool = True) -> dict:
     """Stability margins and closed-loop figures of the gimbal axis loop.
 
     Returns a dict with ``gain_margin_db``, ``gain_margin``, ``phase_margin_deg``,
     ``crossover_rad_s`` (gain crossover), ``phase_crossover_rad_s``, ``bandwidth_hz`` (closed
     loop, -3 dB), ``delay_margin_ms`` and, with ``step``, the closed-loop step response of the
     target angle -> camera angle: ``overshoot_pct``, ``rise_time_s``, ``settling_time_s`` (2 %),
-    ``steady_state`` and the ramp following error for 1 rad/s (``ramp_error_rad``, 0 with an integral).
+    ``steady_state`` and the ramp following error for 1 rad/s (``ramp_error_rad``, 0 with an integral);
+    with ``sampled``, the same margins of :func:`discrete_loop` (``discrete_*``).
     """
     import control as ct
 
@@ -472,6 +501,22 @@ def margins(gains: ControlGains, plant: ServoAxisPlant | None = None, *, step: b
         "bandwidth_hz": float(ct.bandwidth(T) / (2 * math.pi)),
         "closed_loop_stable": bool(np.all(np.real(ct.poles(T)) < 0)),
     }
+    # cross-check on the sampled loop (integer-sample delay, rounded up: a little pessimistic)
+    if sampled:
+        Ld = discrete_loop(gains, plant)
+        with warnings.catch_warnings():
+            # python-control falls back from its polynomial to its frequency-grid method for
+            # high-order discrete loops and says so; the fallback is what we want
+            warnings.simplefilter("ignore", UserWarning)
+            gmd, pmd, _smd, _wpcd, wgcd, _ = ct.stability_margins(Ld)
+        Td = ct.feedback(Ld, 1)
+        out.update(
+            discrete_phase_margin_deg=float(pmd),
+            discrete_gain_margin_db=float(20 * math.log10(gmd)) if np.isfinite(gmd) and gmd > 0 else float("inf"),
+            discrete_crossover_rad_s=float(wgcd),
+            discrete_delay_samples=int(math.ceil(plant.loop_delay_s / plant.sample_period_s - 1e-9)),
+            discrete_stable=bool(np.all(np.abs(ct.poles(Td)) < 1.0)),
+        )
     if step:
         t_end = max(20.0 / max(wgc, 1e-3), 1.0)
         t = np.linspace(0.0, t_end, 4000)

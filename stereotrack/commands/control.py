@@ -84,6 +84,8 @@ def _margins(args) -> int:
         ("bandwidth", f"{m['bandwidth_hz']:.3g} Hz (closed loop, -3 dB)"),
         ("step", f"overshoot {m['overshoot_pct']:.1f} %, rise {m['rise_time_s'] * 1e3:.0f} ms, "
                  f"settling (2 %) {m['settling_time_s']:.2f} s"),
+        ("sampled loop", f"PM {m['discrete_phase_margin_deg']:.2f}°, GM {m['discrete_gain_margin_db']:.2f} dB with "
+                         f"{m['discrete_delay_samples']} whole frames of delay (rounded up); stable {m['discrete_stable']}"),
         ("stable", str(m["closed_loop_stable"])),
     ]
     if not math.isfinite(m["gain_margin_db"]):

@@ -181,3 +181,16 @@ def test_second_order_servo_model():
     plant = ServoAxisPlant(servo_damping=0.7)
     gains = design_gains(plant, 50.0)
     assert margins(gains, plant)["phase_margin_deg"] >= 50.0 - 1e-6
+
+
+def test_sampled_loop_agrees_with_continuous_model():
+    """With a delay of exactly two frames, the continuous model (delay + half a frame of ZOH,
+    Padé) and the sampled loop (ZOH discretisation, z^-2, the PID's own difference equation)
+    must give nearly the same phase margin: this checks the modelling, not only the design."""
+    plant = ServoAxisPlant(loop_delay_s=2 / 30, sample_period_s=1 / 30)
+    gains = design_gains(plant, 50.0)
+    m = margins(gains, plant, step=False)
+    assert m["discrete_delay_samples"] == 2
+    assert m["discrete_stable"]
+    assert abs(m["discrete_phase_margin_deg"] - m["phase_margin_deg"]) < 2.0
+    assert abs(m["discrete_crossover_rad_s"] - m["crossover_rad_s"]) / m["crossover_rad_s"] < 0.05
