@@ -1,0 +1,329 @@
+"""Data collection for the calibration steps: plan the motion, move the gimbals through the
+DYNAMIXEL driver, wait until they are still, grab a fresh frame, detect the markers.
+
+Everything here sees only what a real rig gives: encoder ticks over the bus and camera frames.
+The one exception is :class:`SimStage`, the stand-in for the technician on the virtual rig: it
+puts calibration objects into the simulated scene (the large pattern in front of a gimbal, a
+chessboard in front of a camera, the cross) and drives the crane to the requested joint
+angles. It never hands truth to the estimators.
+
+Stops are approached from one side (pre-positioned ``approach_margin_deg`` before the stop)
+so backlash is the same within a pass; two passes in opposite directions expose it.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from calibration.axes import PatternGeometry, PatternView
+from calibration.crane import StereoTipObservation
+from calibration.extrinsics import CrossView
+from hardware.gimbal import aim_angles
+from vision.errors import EstimationError, StereotrackError
+from vision.gimbal import TICKS_PER_MOTOR_TURN, GimbalModel
+from vision.markers import MarkerDetector
+
+
+class CaptureError(StereotrackError):
+    """The rig did not deliver what the capture needs (no frame, servo did not settle)."""
+
+
+@dataclass
+class GimbalIO:
+    """One gimbal as the capture sees it: servo ids, gear ratio, its camera source."""
+
+    name: str
+    pan_id: int
+    tilt_id: int
+    source: object  # FrameSource
+    gear_ratio: tuple[float, float] = (3.0, 3.0)
+
+    def ticks_per_deg(self, axis: int) -> float:
+        return TICKS_PER_MOTOR_TURN * self.gear_ratio[axis] / 360.0
+
+
+class Capturer:
+    """Moves gimbals and grabs still frames with marker detections."""
+
+    def __init__(self, bus, *, detector: MarkerDetector | None = None, settle_tol_ticks: int = 2,
+                 settle_timeout_s: float = 15.0, exposure_margin_ms: float = 15.0, frame_timeout_s: float = 5.0,
+                 approach_margin_deg: float = 1.0, progress=None):
+        self.bus = bus
+        self.detector = detector or MarkerDetector()
+        self.tol = int(settle_tol_ticks)
+        self.settle_timeout_s = settle_timeout_s
+        self.margin_ns = int(exposure_margin_ms * 1e6)
+        self.frame_timeout_s = frame_timeout_s
+        self.approach_margin_deg = approach_margin_deg
+        self.progress = progress
+        self.n_frames = 0
+
+    # ------------------------------------------------------------------ motion
+    def read_ticks(self, ids) -> dict[int, int]:
+        s = self.bus.sync_read_state(list(ids))
+        missing = [i for i in ids if i not in s.positions]
+        if missing:
+            raise CaptureError(f"servos {missing} did not answer the sync read")
+        return {int(i): int(s.positions[i]) for i in ids}
+
+    def move(self, goals: dict[int, int]) -> tuple[dict[int, int], int]:
+        """Write goals, wait until every servo is within tolerance and still; (ticks, t_still_ns)."""
+        goals = {int(k): int(v) for k, v in goals.items()}
+        self.bus.sync_write_goal_positions(goals)
+        t_end = time.monotonic() + self.settle_timeout_s
+        still = 0
+        last = None
+        while time.monotonic() < t_end:
+            s = self.bus.sync_read_state(list(goals))
+            if all(i in s.positions for i in goals):
+                near = all(abs(s.positions[i] - g) <= self.tol for i, g in goals.items())
+                stopped = all(abs(s.velocities.get(i, 0)) == 0 for i in goals)
+                same = last is not None and all(s.positions[i] == last[i] for i in goals)
+                still = still + 1 if (near and stopped and same) else 0
+                last = {i: int(s.positions[i]) for i in goals}
+                if still >= 2:
+                    return last, time.monotonic_ns()
+            time.sleep(0.01)
+        raise CaptureError(f"servos {sorted(goals)} did not settle at {goals} within {self.settle_timeout_s:g} s (last {last})")
+
+    def move_from_side(self, goals: dict[int, int], approach: dict[int, int], tpd: dict[int, float]):
+        """Pre-position ``approach_margin_deg`` before each goal (against ``approach``), then move."""
+        pre = {i: int(g - approach.get(i, 0) * self.approach_margin_deg * tpd[i]) for i, g in goals.items()}
+        if any(pre[i] != goals[i] for i in goals):
+            self.move(pre)
+        return self.move(goals)
+
+    # ------------------------------------------------------------------ frames
+    def grab(self, source, after_ns: int):
+        """The first frame whose exposure is entirely after ``after_ns``."""
+        t_end = time.monotonic() + self.frame_timeout_s
+        while time.monotonic() < t_end:
+            f = source.read(timeout_s=max(0.05, t_end - time.monotonic()))
+            if f is None:
+                continue
+            if f.t_exposure_ns > after_ns + self.margin_ns:
+                self.n_frames += 1
+                return f
+        raise CaptureError(f"camera {getattr(source, 'name', '?')}: no fresh frame within {self.frame_timeout_s:g} s")
+
+    def detect(self, image):
+        d = self.detector.detect(image)
+        return np.asarray(d.ids, int).ravel(), np.asarray(d.corners_px, float).reshape(-1, 4, 2)
+
+    def view(self, g: GimbalIO, goals: dict[int, int], approach=(0, 0)):
+        tpd = {g.pan_id: g.ticks_per_deg(0), g.tilt_id: g.ticks_per_deg(1)}
+        ap = {g.pan_id: approach[0], g.tilt_id: approach[1]}
+        ticks, t = self.move_from_side(goals, ap, tpd) if any(approach) else self.move(goals)
+        f = self.grab(g.source, t)
+        ids, corners = self.detect(f.image)
+        if self.progress is not None:
+            self.progress.update(1)
+        return ticks, ids, corners, f
+
+
+# ---------------------------------------------------------------------- step 2 planning
+def _count_known(ids, geo: PatternGeometry) -> int:
+    return int(sum(int(i) in geo.corners_m for i in ids))
+
+
+def probe_range(cap: Capturer, g: GimbalIO, geo: PatternGeometry, start: dict[int, int], axis: int, *,
+                max_deg: float = 30.0, step_deg: float = 3.0, min_markers: int = 6) -> tuple[float, float]:
+    """Widest range [deg] of one axis around ``start`` (each side probed outwards) keeping the pattern in view."""
+    sid = g.pan_id if axis == 0 else g.tilt_id
+    tpd = g.ticks_per_deg(axis)
+    out = []
+    for d in (1, -1):
+        reach = 0.0
+        a = step_deg
+        while a <= max_deg + 1e-9:
+            goals = dict(start)
+            goals[sid] = int(start[sid] + d * a * tpd)
+            _, ids, _, _ = cap.view(g, goals)
+            if _count_known(ids, geo) < min_markers:
+                break
+            reach = a
+            a += step_deg
+        out.append(d * reach)
+    return out[1], out[0]
+
+
+def capture_axis_views(cap: Capturer, g: GimbalIO, geo: PatternGeometry, *, n_stops: int = 15,
+                       max_deg: float = 30.0, grid: int = 3, both_directions: bool = True,
+                       min_markers: int = 6) -> tuple[list[PatternView], dict]:
+    """Plan and run the step-2 sweeps of one gimbal; returns the views and the plan."""
+    ids_ = (g.pan_id, g.tilt_id)
+    start = cap.read_ticks(ids_)
+    _, ids, _, _ = cap.view(g, start)
+    if _count_known(ids, geo) < min_markers:
+        raise EstimationError(f"{g.name}: the axis pattern is not in view at the start pose "
+                              f"({_count_known(ids, geo)} of its markers seen); place it in front of the camera")
+    plan = {"start_ticks": [int(start[i]) for i in ids_]}
+    rng_deg = {}
+    for axis, name in ((0, "pan"), (1, "tilt")):
+        lo, hi = probe_range(cap, g, geo, start, axis, max_deg=max_deg, min_markers=min_markers)
+        rng_deg[name] = (lo, hi)
+    plan["range_deg"] = rng_deg
+    views = []
+    for axis, name in ((0, "pan"), (1, "tilt")):
+        lo, hi = rng_deg[name]
+        if hi - lo < 1e-6:
+            continue
+        sid = ids_[axis]
+        stops = np.linspace(lo, hi, n_stops)
+        for d in ((1, -1) if both_directions else (1,)):
+            for a in stops[::d]:
+                goals = dict(start)
+                goals[sid] = int(round(start[sid] + a * g.ticks_per_deg(axis)))
+                appr = [1, 1]
+                appr[axis] = d
+                ticks, mid, corners, f = cap.view(g, goals, approach=tuple(appr))
+                views.append(PatternView(ticks[g.pan_id], ticks[g.tilt_id], mid, corners, name, geo.name,
+                                         tuple(appr), f.t_exposure_ns))
+    if grid:
+        for a in np.linspace(rng_deg["pan"][0], rng_deg["pan"][1], grid + 2)[1:-1]:
+            for b in np.linspace(rng_deg["tilt"][0], rng_deg["tilt"][1], grid + 2)[1:-1]:
+                goals = {g.pan_id: int(round(start[g.pan_id] + a * g.ticks_per_deg(0))),
+                         g.tilt_id: int(round(start[g.tilt_id] + b * g.ticks_per_deg(1)))}
+                ticks, mid, corners, f = cap.view(g, goals, approach=(1, 1))
+                views.append(PatternView(ticks[g.pan_id], ticks[g.tilt_id], mid, corners, "grid", geo.name,
+                                         (1, 1), f.t_exposure_ns))
+    cap.move(start)
+    plan["n_views"] = len(views)
+    return views, plan
+
+
+# ---------------------------------------------------------------------- step 3
+def find_object(cap: Capturer, g: GimbalIO, geo: PatternGeometry, start: dict[int, int], *,
+                pan_deg=(-60, 60), tilt_deg=(-30, 10), step_deg: float = 12.0, min_markers: int = 3):
+    """Search pan/tilt (grid, nearest first) until the object's markers are seen; returns (ticks, ids, corners)."""
+    cands = [(a, b) for a in np.arange(pan_deg[0], pan_deg[1] + 1e-9, step_deg)
+             for b in np.arange(tilt_deg[0], tilt_deg[1] + 1e-9, step_deg * 0.8)]
+    cands.sort(key=lambda ab: ab[0] ** 2 + ab[1] ** 2)
+    for a, b in cands:
+        goals = {g.pan_id: int(start[g.pan_id] + a * g.ticks_per_deg(0)),
+                 g.tilt_id: int(start[g.tilt_id] + b * g.ticks_per_deg(1))}
+        ticks, ids, corners, _ = cap.view(g, goals)
+        if _count_known(ids, geo) >= min_markers:
+            return ticks, ids, corners
+    raise EstimationError(f"{g.name}: the {geo.name} was not found anywhere in pan {pan_deg} x tilt {tilt_deg} deg")
+
+
+def center_on(cap: Capturer, g: GimbalIO, model: GimbalModel, camera, geo: PatternGeometry, ticks, ids, corners,
+              iterations: int = 2):
+    """Turn the gimbal so that the seen markers' centroid is at the image centre (model-based)."""
+    for _ in range(iterations):
+        sel = [k for k, i in enumerate(ids) if int(i) in geo.corners_m]
+        if not sel:
+            break
+        uv = corners[sel].reshape(-1, 2).mean(0)
+        ray = camera.unproject(uv[None])[0]
+        th = model.angles_from_ticks(ticks[g.pan_id], ticks[g.tilt_id])
+        # the seen point (at a nominal 4 m) in the gimbal base, then aim the model at it
+        p_base = model.T_gimbal_cam(*th) @ np.append(4.0 * ray, 1.0)
+        local = GimbalModel(model.camera, model.pan, model.tilt, model.M_gimbal_cam, np.eye(4))
+        new_p, new_t = aim_angles(local, p_base[:3], initial_rad=tuple(float(v) for v in th))
+        goals = {g.pan_id: int(model.pan.rad_to_ticks(new_p)), g.tilt_id: int(model.tilt.rad_to_ticks(new_t))}
+        ticks, ids, corners, _ = cap.view(g, goals)
+    return ticks, ids, corners
+
+
+def capture_cross_views(cap: Capturer, g: GimbalIO, model, camera, cross: PatternGeometry, *,
+                        offsets_deg=((0, 0), (-4, -2), (4, 2), (-4, 3), (4, -3)), search_start=None) -> list[CrossView]:
+    """Find the cross, centre it, and take views with it at several places of the image."""
+    start = search_start or cap.read_ticks((g.pan_id, g.tilt_id))
+    ticks, ids, corners = find_object(cap, g, cross, start)
+    ticks, ids, corners = center_on(cap, g, model, camera, cross, ticks, ids, corners)
+    base = dict(ticks)
+    views = []
+    for a, b in offsets_deg:
+        goals = {g.pan_id: int(base[g.pan_id] + a * g.ticks_per_deg(0)),
+                 g.tilt_id: int(base[g.tilt_id] + b * g.ticks_per_deg(1))}
+        t, mid, cr, _ = cap.view(g, goals, approach=(1, 1))
+        if _count_known(mid, cross) >= 2:
+            views.append(CrossView(t[g.pan_id], t[g.tilt_id], mid, cr, (1, 1)))
+    if not views:
+        raise EstimationError(f"{g.name}: lost the cross while taking the step-3 views")
+    return views
+
+
+# ---------------------------------------------------------------------- step 4
+def tip_observation(cap: Capturer, gios: list[GimbalIO], models, aim_point_world, tracked_id: int):
+    """Aim both gimbals at a predicted point, grab both frames, return the tracked marker's corners."""
+    goals = {}
+    for g, m in zip(gios, models, strict=True):
+        p, t = aim_angles(m, np.asarray(aim_point_world, float))
+        goals[g.pan_id] = int(m.pan.rad_to_ticks(p))
+        goals[g.tilt_id] = int(m.tilt.rad_to_ticks(t))
+    ticks, t_still = cap.move(goals)
+    out = []
+    for g in gios:
+        f = cap.grab(g.source, t_still)
+        ids, corners = cap.detect(f.image)
+        k = np.flatnonzero(ids == tracked_id)
+        out.append(None if len(k) == 0 else corners[k[0]])
+    if cap.progress is not None:
+        cap.progress.update(1)
+    if any(o is None for o in out):
+        return None, ticks
+    return out, ticks
+
+
+def capture_crane_rotation(cap: Capturer, gios, models, cams, stage, joint_values_rad, *, which: str,
+                           tracked_id: int, first_guess_world) -> tuple[list[StereoTipObservation], np.ndarray]:
+    """Stop-and-go capture of the tip marker over crane joint values; returns observations + points.
+
+    The corners of the tracked marker are triangulated one by one and averaged: the 3D centroid
+    of a square's corners is its centre, which the image mean of the corners is not.
+    """
+    from calibration.crane import triangulate_tip
+
+    guess = np.asarray(first_guess_world, float)
+    obs, pts = [], []
+    for v in joint_values_rad:
+        stage.crane_to(which, v)
+        corners, ticks = tip_observation(cap, gios, models, guess, tracked_id)
+        if corners is None:
+            continue
+        tk = [(ticks[g.pan_id], ticks[g.tilt_id]) for g in gios]
+        o4 = [StereoTipObservation(corners[0][k], corners[1][k], tk[0], tk[1]) for k in range(4)]
+        X, _ = triangulate_tip(cams, models, o4)
+        if not np.all(np.isfinite(X)):
+            continue
+        c = X.mean(0)
+        obs.append(StereoTipObservation(corners[0].mean(0), corners[1].mean(0), tk[0], tk[1]))
+        pts.append(c)
+        guess = c
+    return obs, np.array(pts).reshape(-1, 3)
+
+
+# ---------------------------------------------------------------------- the virtual technician
+class SimStage:
+    """Stages the virtual rig's scene for each step (what a technician does on a real rig)."""
+
+    def __init__(self, rig):
+        self.rig = rig
+        self._slew = 0.0
+        self._boom = np.radians(77.0)
+
+    def show(self, names: list[str]) -> None:
+        for n in self.rig.scene.names:
+            self.rig.scene.set_present(n, n in names)
+
+    def hold_board_in_front(self, cam: str, board, T_cam_board: np.ndarray, name: str = "calib_board") -> None:
+        """Hold a board at a pose relative to the camera (the technician looks at the live view)."""
+        T_world_cam = self.rig.sim_camera_pose(cam)
+        T = T_world_cam @ T_cam_board
+        if name in self.rig.scene:
+            self.rig.scene.remove(name)
+        self.rig.scene.add(name, board, T, present=True, px_per_m=4000.0)
+
+    def crane_to(self, which: str, value_rad: float) -> None:
+        if which == "slew":
+            self._slew = float(value_rad)
+        else:
+            self._boom = float(value_rad)
+        self.rig.crane.set_state(self._slew, self._boom)
+        time.sleep(0.02)
