@@ -371,7 +371,7 @@ def ransac(
         small-sample factor ``1 + 5 / (N - p)`` times the chi-quantile rule of
         ``residual_dof``-dimensional residual norms, see ``_robust_scale``).
     max_trials, confidence : stop after ``max_trials`` or when the adaptive count for the
-        given confidence is reached (RANSAC only).
+        given confidence is reached.
     rng : seed or generator (default fixed, so results are reproducible).
     residual_dof : dimension of the error whose norm ``residual_fn`` returns (1 for signed
         scalar residuals, 3 for 3D point distances); only used without ``threshold``.
@@ -403,12 +403,15 @@ def ransac(
             score = float(np.minimum(r**2, threshold**2).sum())
         if score < best_score:
             best_score, best_model = score, model
-            if threshold is not None:
-                w = np.mean(r < threshold)
-                if w >= 1:
-                    needed = trials
-                elif w > 0:
-                    needed = int(np.ceil(np.log(1 - confidence) / np.log(1 - w**min_samples)))
+            # Adaptive trial count from the inlier fraction of the best model so far; for
+            # LMedS the fraction under the provisional threshold (always >= 1/2).
+            thr = threshold if threshold is not None else (
+                (1 + 5 / max(n - min_samples, 1)) * _robust_scale(r, residual_dof))
+            w = np.mean(r <= thr)
+            if w >= 1:
+                needed = trials
+            elif w > 0:
+                needed = int(np.ceil(np.log(1 - confidence) / np.log(1 - w**min_samples)))
     if best_model is None:
         raise EstimationError(f"RANSAC: every one of {trials} minimal samples was degenerate")
     r = np.abs(residual_fn(best_model, data))

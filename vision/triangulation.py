@@ -297,18 +297,17 @@ def _projection_jacobian(
 
     The step is relative to the depth so the truncation error stays ~1e-10 px at any range.
     """
-    p = np.asarray(p_world_m, dtype=float)
-    uv = camera.project_world(T_cam_world, p)
+    p = np.asarray(p_world_m, dtype=float).reshape(-1, 3)
+    n = len(p)
     depth = np.abs(p @ T_cam_world[2, :3] + T_cam_world[2, 3])
     h = step_m * np.maximum(depth, 1e-3)
-    J = np.empty(p.shape[:-1] + (2, 3))
-    for k in range(3):
-        e = np.zeros(3)
-        e[k] = 1.0
-        up = camera.project_world(T_cam_world, p + h[:, None] * e)
-        um = camera.project_world(T_cam_world, p - h[:, None] * e)
-        J[..., k] = (up - um) / (2 * h[:, None])
-    return uv, J
+    # One projection call for the point and its six perturbations (the call overhead
+    # dominates for the few points of a frame).
+    offsets = np.concatenate([np.zeros((1, 3)), np.eye(3), -np.eye(3)])  # (7, 3)
+    q = p[None] + offsets[:, None, :] * h[None, :, None]  # (7, N, 3)
+    uv_all = camera.project_world(T_cam_world, q.reshape(-1, 3)).reshape(7, n, 2)
+    J = ((uv_all[1:4] - uv_all[4:7]) / (2 * h[None, :, None])).transpose(1, 2, 0)  # (N, 2, 3)
+    return uv_all[0], J
 
 
 def _check_views(cameras, T_world_cams, uv_px=None) -> None:
@@ -329,6 +328,7 @@ def refine_reprojection(
     uv_px: list[np.ndarray],
     p0_world_m: np.ndarray,
     iterations: int = 5,
+    tol_m: float = 1e-12,
 ) -> np.ndarray:
     """Gauss-Newton minimisation of the summed squared pixel reprojection error, per point.
 
@@ -337,7 +337,8 @@ def refine_reprojection(
     cameras, T_world_cams : V camera models and poses.
     uv_px : V arrays (N, 2) of observed (distorted) pixels; NaN = not seen in that view.
     p0_world_m : (N, 3) start points (e.g. from DLT).
-    iterations : Gauss-Newton steps (converges quadratically; 3-5 are plenty).
+    iterations : maximum Gauss-Newton steps (converges quadratically; 3-5 are plenty).
+    tol_m : stop early once no point moves by more than this [m].
 
     Returns
     -------
@@ -362,6 +363,8 @@ def refine_reprojection(
         H_s = np.where(ok[:, None, None], H, np.eye(3))
         step = np.linalg.solve(H_s, g[..., None])[..., 0]
         p = np.where(ok[:, None], p - step, np.nan)
+        if not np.nanmax(np.abs(np.where(ok[:, None], step, 0.0)), initial=0.0) > tol_m:
+            break
     return p
 
 
