@@ -46,6 +46,26 @@ def register(sub, group) -> None:
     q.add_argument("--json", action="store_true")
     q.set_defaults(func=run_pair)
 
+    c = cal.add_parser(
+        "capture",
+        help="collect intrinsic-calibration views live, with coverage/tilt guidance and a good-enough stop",
+        description="Read frames from a camera (device index, URL, video file) or an image glob, keep "
+        "the views that add image coverage or a new board tilt, recalibrate after each, print what "
+        "to capture next, and stop when coverage, tilt spread and focal-length precision are good "
+        "enough. Kept frames are saved as PNG in --out-dir (so 'calibrate intrinsics' can redo it).",
+    )
+    c.add_argument("--camera", required=True, metavar="SRC",
+                   help="device index (0), URL, video file, or a quoted image glob ('shots/*.png')")
+    c.add_argument("--board", required=True, metavar="SPEC")
+    c.add_argument("--out-dir", required=True, metavar="DIR", help="kept frames are written here")
+    c.add_argument("--model", choices=("standard", "rational"), default="standard")
+    c.add_argument("--max-frames", type=int, default=0, help="stop after this many frames (0 = until good or end)")
+    c.add_argument("--keep-going", action="store_true", help="do not stop when the set is good enough")
+    c.add_argument("--out", metavar="CAMERA.yaml")
+    c.add_argument("--report", metavar="PICTURE.png")
+    c.add_argument("--json", action="store_true")
+    c.set_defaults(func=run_capture)
+
 
 def _load_camera(path: str):
     from vision.camera import CameraModel
@@ -132,4 +152,84 @@ def run_pair(args) -> int:
           f"{check.T_right_left[:3, 3].round(5).tolist()} m")
     for r in check.views_rejected:
         print(f"  {r.path}: rejected ({r.reason})")
+    return 0
+
+
+def _open_source(src: str):
+    import glob as globlib
+
+    from hardware.cameras import FolderSource, VideoCaptureSource
+
+    if any(ch in src for ch in "*?[") or Path(src).is_dir():
+        pattern = str(Path(src) / "*") if Path(src).is_dir() else src
+        n = len(globlib.glob(pattern))
+        if n == 0:
+            raise InputError(f"no images match '{pattern}'")
+        # A queue as long as the folder: offline frames must not be dropped while we calibrate.
+        return FolderSource(pattern, name="cam", rate_hz=50.0, queue_size=min(max(n, 2), 500))
+    return VideoCaptureSource(src, name="cam", realtime=False, queue_size=2)
+
+
+def run_capture(args) -> int:
+    import cv2
+
+    from calibration.intrinsics_capture import IntrinsicsCapture
+    from stereotrack.cli import print_json
+    from vision.calib_boards import parse_board_spec
+
+    board = parse_board_spec(args.board)
+    out_dir = Path(args.out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    source = _open_source(args.camera)
+    session = None
+    n_frames = 0
+    log = (lambda *a: None) if args.json else print
+    with source:
+        while True:
+            frame = source.read(timeout_s=5.0)
+            if frame is None:
+                if source.stopped:
+                    break
+                continue
+            n_frames += 1
+            if session is None:
+                session = IntrinsicsCapture(board, (frame.image.shape[1], frame.image.shape[0]), model=args.model)
+            name = str(out_dir / f"view_{len(session.views):03d}.png")
+            update = session.offer(frame.image, name)
+            if update.kept:
+                cv2.imwrite(name, frame.image)
+                g = update.guidance
+                log(f"frame {frame.seq}: {update.reason}; {update.n_kept} views, coverage {g.coverage:.0%}, "
+                    f"tilt spans {g.tilt_x_span_deg:.0f}/{g.tilt_y_span_deg:.0f} deg"
+                    + ("" if g.fx_std_rel is None else f", std fx {100 * g.fx_std_rel:.3f} %"))
+                if g.advice:
+                    log(f"  next: {g.advice[0]}")
+            if session.good_enough and not args.keep_going:
+                log("capture is good enough")
+                break
+            if args.max_frames and n_frames >= args.max_frames:
+                break
+        stats = source.stats
+    if session is None:
+        raise InputError(f"camera '{args.camera}' delivered no frames ({stats.reason or 'no reason given'})")
+    if session.result is None:
+        raise InputError(f"the board {board.spec()} was usable in only {len(session.views)} of {n_frames} "
+                         f"frame(s) from '{args.camera}'; intrinsic calibration needs at least 3 views")
+    result = session.result
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(result.camera.to_yaml())
+    if args.report:
+        from calibration.report import write_intrinsics_report
+
+        write_intrinsics_report(result, args.report, session.guidance)
+    summary = result.summary()
+    summary.update(guidance=session.guidance.to_dict(), frames_seen=n_frames, frames_dropped=stats.dropped,
+                   out_dir=str(out_dir), camera_file=args.out, report=args.report)
+    if args.json:
+        print_json(summary)
+    else:
+        print(f"{len(result.views_used)} views kept of {n_frames} frames; RMS {result.rms_px:.4f} px; "
+              f"fx {result.camera.fx:.2f} fy {result.camera.fy:.2f} px; "
+              f"{'GOOD ENOUGH' if session.good_enough else 'not yet good enough'}")
     return 0

@@ -387,3 +387,24 @@ def test_report_picture_written(tmp_path, left_result):
     assert img is not None and img.shape[1] > img.shape[0] > 300
     # Not a blank canvas: the plots drew something.
     assert img.std() > 10
+
+
+# ------------------------------------------------------------------------------ live capture
+def test_capture_session_keeps_new_views_and_says_when_good():
+    _need_data()
+    from calibration.intrinsics_capture import IntrinsicsCapture
+
+    paths = sorted(DATA.glob("left??.jpg"))
+    session = IntrinsicsCapture(BOARD, (640, 480))
+    first = read_gray(str(paths[0]))
+    assert session.offer(first, "a").kept
+    again = session.offer(first, "a again")
+    assert not again.kept and "nothing new" in again.reason
+    assert not session.offer(np.full((480, 640), 128, np.uint8), "blank").kept
+    assert not session.offer(np.zeros((10, 10), np.uint8), "tiny").kept
+    states = [session.offer(read_gray(str(p)), p.name) for p in paths[1:]]
+    assert session.good_enough and states[-1].guidance.good_enough
+    # Not every view is needed, and the running calibration is the batch one within 1 sigma.
+    assert 3 <= len(session.views) <= len(paths)
+    full = calibrate_intrinsics(str(DATA / "left*.jpg"), BOARD, progress=False)
+    assert abs(session.result.camera.fx - full.camera.fx) < full.std_intrinsics["fx"]

@@ -125,3 +125,25 @@ def test_pair_with_missing_camera_file(tmp_path, capsys):
                  "--left-camera", str(tmp_path / "nope.yaml")])
     err = capsys.readouterr().err
     assert code == 2 and "nope.yaml" in err and len(err.strip().splitlines()) == 1
+
+
+def test_capture_from_image_glob(tmp_path, capsys):
+    _need_data()
+    code = main(["calibrate", "capture", "--camera", str(DATA / "left*.jpg"), "--board", SPEC,
+                 "--out-dir", str(tmp_path / "kept"), "--out", str(tmp_path / "cam.yaml"), "--json"])
+    d = json.loads(capsys.readouterr().out)
+    assert code == 0
+    assert d["guidance"]["good_enough"] and d["frames_dropped"] == 0
+    kept = sorted((tmp_path / "kept").glob("view_*.png"))
+    assert len(kept) == d["views_used"] >= 3
+    # The kept frames recalibrate to the same camera with the batch command.
+    code = main(["calibrate", "intrinsics", "--images", str(tmp_path / "kept" / "*.png"), "--board", SPEC, "--json"])
+    d2 = json.loads(capsys.readouterr().out)
+    np.testing.assert_allclose(d2["K"], d["K"], rtol=1e-6)
+
+
+def test_capture_source_without_frames(tmp_path, capsys):
+    code = main(["calibrate", "capture", "--camera", str(tmp_path / "none*.png"), "--board", SPEC,
+                 "--out-dir", str(tmp_path / "kept")])
+    err = capsys.readouterr().err
+    assert code == 2 and "no images match" in err and len(err.strip().splitlines()) == 1
