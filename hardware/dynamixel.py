@@ -266,6 +266,8 @@ class DynamixelBus:
         try:
             if self._port is None:
                 return
+            # an interrupted transaction (Ctrl-C, SIGTERM) may have left the SDK's busy flag
+            self._port.is_using = False
             for sid in sorted(self._touched):
                 try:
                     self._ph.write1ByteTxRx(self._port, sid, ct.ADDR_TORQUE_ENABLE, 0)
@@ -314,6 +316,8 @@ class DynamixelBus:
         port = self._require_port()
         last = None
         for attempt in range(1 + self.retries):
+            # we hold the lock: a flag left set by an interrupted transaction is stale
+            port.is_using = False
             out = fn(port, servo_id, *args)
             result = out[-2] if isinstance(out, tuple) and len(out) >= 2 else out
             if result == sdk.COMM_SUCCESS:
@@ -565,6 +569,7 @@ class DynamixelBus:
                     break
                 if attempt:
                     self.stats["retries"] += 1
+                port.is_using = False
                 result = self._ph.syncReadTx(port, addr, n, pending, len(pending), False)
                 if result != sdk.COMM_SUCCESS:
                     port.is_using = False
@@ -644,6 +649,7 @@ class DynamixelBus:
                 self._touched.add(sid)
             self.stats["sync_writes"] += 1
             for _attempt in range(1 + self.retries):
+                port.is_using = False
                 result = group.txPacket()
                 port.is_using = False
                 if result == sdk.COMM_SUCCESS:

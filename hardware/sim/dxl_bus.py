@@ -304,14 +304,16 @@ class SimulatedBus:
             reply = self._execute(s, inst, prm, bcast)
             if reply is not None and not bcast:
                 replies.append((s, reply))
-        self._send(replies)
-        # REBOOT / FACTORY RESET act after their status packet went out
+        # REBOOT / FACTORY RESET: the status packet is built with the old state (a real servo
+        # answers, then resets); applying the reset before sending it means a client never
+        # sees the old state after the reply
         if inst == p2.INST_REBOOT:
             for s in targets:
                 s.reboot()
         elif inst == p2.INST_FACTORY_RESET and not bcast and len(prm) == 1:
             for s in targets:
                 s.factory_reset(prm[0])
+        self._send(replies)
 
     def servos_for(self, sid: int) -> list[SimServo]:
         if sid == p2.BROADCAST_ID:

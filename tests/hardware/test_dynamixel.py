@@ -1,0 +1,342 @@
+"""The DYNAMIXEL driver: one suite against the simulated bus and (given a port) real servos.
+
+Real hardware: ``STEREOTRACK_PORT=/dev/ttyUSB0 [STEREOTRACK_IDS=1,2] [STEREOTRACK_BAUD=1000000]
+pytest -m hardware tests/hardware/test_dynamixel.py``. The servos must be free to turn a few
+hundred ticks either way (``STEREOTRACK_TRAVEL_TICKS``, default 1024 on hardware).
+Fault-injection tests run on the simulator only.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from dataclasses import dataclass
+
+import pytest
+
+from hardware import control_tables as ct
+from hardware.dynamixel import BusSample, DynamixelBus, ServoError, ServoNotFoundError
+from hardware.sim.dxl_bus import SimulatedBus
+from hardware.sim.servo_model import TICKS_S_PER_VEL_UNIT, SimServo
+
+
+@dataclass
+class Env:
+    bus: DynamixelBus
+    ids: list[int]
+    sim: SimulatedBus | None
+    travel: int  # ticks a servo may move in a test
+
+
+def _sim_env() -> tuple[Env, SimulatedBus]:
+    sim = SimulatedBus([SimServo(i, "mx-64", gear_ratio=3.0) for i in (1, 2)])
+    port = sim.start()
+    bus = DynamixelBus(port, retries=3)
+    bus.open()
+    for i in (1, 2):  # fastest the table allows (1023 * 0.229 rev/min), to keep tests short
+        bus.write(i, ct.ADDR_VELOCITY_LIMIT, 4, 1023)
+    return Env(bus, [1, 2], sim, 3 * 4096), sim
+
+
+def _real_env() -> Env:
+    port = os.environ.get("STEREOTRACK_PORT")
+    if not port:
+        pytest.skip("real DYNAMIXEL bus: set STEREOTRACK_PORT (and STEREOTRACK_IDS)")
+    ids = [int(t) for t in os.environ.get("STEREOTRACK_IDS", "1,2").split(",")]
+    bus = DynamixelBus(port, int(os.environ.get("STEREOTRACK_BAUD", "1000000")))
+    bus.open()
+    return Env(bus, ids, None, int(os.environ.get("STEREOTRACK_TRAVEL_TICKS", "1024")))
+
+
+@pytest.fixture(params=["sim", pytest.param("real", marks=pytest.mark.hardware)])
+def env(request):
+    if request.param == "sim":
+        e, sim = _sim_env()
+    else:
+        e, sim = _real_env(), None
+    try:
+        yield e
+    finally:
+        e.bus.close()
+        if sim is not None:
+            sim.stop()
+
+
+@pytest.fixture
+def sim_env():
+    e, sim = _sim_env()
+    e.bus.configure_extended_position(e.ids, profile_velocity=0, profile_acceleration=0)
+    try:
+        yield e
+    finally:
+        e.bus.close()
+        sim.stop()
+
+
+def wait_reached(bus: DynamixelBus, goals: dict[int, int], timeout_s: float, tol: int = 1) -> float:
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout_s:
+        s = bus.sync_read_state(list(goals))
+        if all(abs(s.positions.get(i, 1 << 40) - g) <= tol for i, g in goals.items()):
+            return time.monotonic() - t0
+        time.sleep(0.002)
+    raise AssertionError(f"goals {goals} not reached in {timeout_s} s: {s.positions}")
+
+
+# ---------------------------------------------------------------------- shared suite
+def test_identify_and_scan(env):
+    for sid in env.ids:
+        info = env.bus.identify(sid)
+        assert info.model_number in ct.MODELS_BY_NUMBER, info
+        assert info.model_name == ct.model_name(info.model_number) and info.firmware_version > 0
+        if env.sim is not None:
+            assert (info.model_number, info.model_name) == (311, "MX-64(2.0)")
+    found = env.bus.scan(env.ids + [200])
+    assert sorted(found) == sorted(env.ids)
+    with pytest.raises(ServoNotFoundError, match=rf"200 silent on {env.bus.port} at 1000000 baud"):
+        env.bus.ping(200)
+
+
+def test_configure_and_sync_read(env):
+    env.bus.configure_extended_position(env.ids, profile_velocity=0, profile_acceleration=0)
+    for sid in env.ids:
+        assert env.bus.read(sid, ct.ADDR_OPERATING_MODE, 1) == ct.OP_MODE_EXTENDED_POSITION
+        assert env.bus.read(sid, ct.ADDR_RETURN_DELAY_TIME, 1) == 0
+        assert env.bus.torque_enabled(sid)
+    before = time.monotonic_ns()
+    s = env.bus.sync_read_state(env.ids)
+    assert isinstance(s, BusSample) and s.ok
+    assert sorted(s.positions) == sorted(s.velocities) == sorted(s.currents) == sorted(env.ids)
+    assert before <= s.t_request_ns <= min(s.t_reply_ns.values()) <= s.t_ns <= time.monotonic_ns()
+    for sid in env.ids:
+        assert s.positions[sid] == env.bus.read_present_position(sid) or env.sim is None
+
+
+def test_multiturn_goal_reached_and_negative(env):
+    bus = env.bus
+    bus.configure_extended_position(env.ids, profile_velocity=0, profile_acceleration=0)
+    p0 = bus.sync_read_state(env.ids).positions
+    goals = {i: p0[i] + env.travel for i in env.ids}
+    bus.sync_write_goal_positions(goals)
+    wait_reached(bus, goals, 5.0)
+    if env.sim is not None:
+        for i in env.ids:  # the gimbal axis turned travel / 4096 / gear turns
+            s = env.sim.servo(i)
+            assert s.output_angle_rad(time.monotonic_ns()) == pytest.approx(
+                2 * 3.141592653589793 * goals[i] / 4096 / 3.0, abs=1e-9)
+    neg = {i: p0[i] - env.travel // 3 for i in env.ids}
+    if env.sim is not None:
+        assert all(g < 0 for g in neg.values())
+    bus.sync_write_goal_positions(neg)
+    wait_reached(bus, neg, 5.0)
+    if env.sim is None:
+        bus.sync_write_goal_positions(p0)
+        wait_reached(bus, p0, 5.0)
+
+
+def test_profile_velocity_limits_speed(env):
+    bus = env.bus
+    vel = 200  # 0.229 rev/min units: 45.8 rev/min = 3126 ticks/s
+    bus.configure_extended_position(env.ids[:1], profile_velocity=vel, profile_acceleration=0)
+    sid = env.ids[0]
+    p0 = bus.read_present_position(sid)
+    d = min(env.travel, 1600)
+    expected_s = d / (vel * TICKS_S_PER_VEL_UNIT)
+    t0 = time.monotonic()
+    bus.write_goal_position(sid, p0 + d)
+    elapsed = wait_reached(bus, {sid: p0 + d}, 5.0) + (time.monotonic() - t0) * 0
+    assert elapsed >= 0.9 * expected_s  # cannot be faster than the profile allows
+    assert elapsed <= 1.3 * expected_s + 0.1
+    bus.set_profile([sid], velocity=0, acceleration=0)
+    bus.write_goal_position(sid, p0)
+    wait_reached(bus, {sid: p0}, 5.0)
+
+
+def test_out_of_range_writes_name_servo_item_value(env):
+    bus, sid = env.bus, env.ids[0]
+    bus.configure_extended_position([sid], profile_velocity=0, profile_acceleration=0)
+    with pytest.raises(ServoError, match=rf"servo {sid} .*Goal Position \(address 116\) = 2000000 out of range"):
+        bus.sync_write_goal_positions({sid: 2_000_000})
+    # the servo itself refuses it (data range error) when written directly
+    with pytest.raises(ServoError, match=rf"servo {sid} .*Goal Position \(address 116\) = 2000000 refused: data range error"):
+        bus.write(sid, ct.ADDR_GOAL_POSITION, 4, 2_000_000)
+    with pytest.raises(ServoError, match=r"Operating Mode \(address 11\) = 3 refused: access error \(EEPROM"):
+        bus.write(sid, ct.ADDR_OPERATING_MODE, 1, 3)  # torque is on
+    try:
+        bus.configure_position([sid], profile_velocity=0, profile_acceleration=0, min_ticks=0, max_ticks=3000)
+        with pytest.raises(ServoError, match=r"= 3500 refused: data limit error \(position limits 0..3000\)"):
+            bus.write(sid, ct.ADDR_GOAL_POSITION, 4, 3500)
+        with pytest.raises(ServoError, match="out of range 0..3000"):
+            bus.sync_write_goal_positions({sid: 3500})
+        assert any(f.kind == "range" and f.servo_id == sid for f in bus.faults)
+    finally:
+        bus.set_position_limits([sid], 0, 4095)
+        bus.configure_extended_position([sid], profile_velocity=0, profile_acceleration=0)
+
+
+def test_threads_share_the_bus(env):
+    bus = env.bus
+    bus.configure_extended_position(env.ids, profile_velocity=0, profile_acceleration=0)
+    p0 = bus.sync_read_state(env.ids).positions
+    errors, samples = [], []
+
+    def reader():
+        try:
+            for _ in range(40):
+                samples.append(bus.sync_read_state(env.ids))
+        except Exception as exc:  # pragma: no cover - reported below
+            errors.append(exc)
+
+    def writer():
+        try:
+            for k in range(40):
+                bus.sync_write_goal_positions({i: p0[i] + (k % 5) for i in env.ids})
+                bus.read(env.ids[-1], ct.ADDR_PRESENT_TEMPERATURE, 1)
+        except Exception as exc:  # pragma: no cover
+            errors.append(exc)
+
+    threads = [threading.Thread(target=reader) for _ in range(3)] + [threading.Thread(target=writer)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(30)
+    assert not errors
+    assert len(samples) == 120 and all(s.ok and len(s.positions) == len(env.ids) for s in samples)
+    bus.sync_write_goal_positions(p0)
+
+
+def test_close_turns_torque_off(env):
+    env.bus.configure_extended_position(env.ids, profile_velocity=0, profile_acceleration=0)
+    env.bus.close()
+    with DynamixelBus(env.bus.port, env.bus.baudrate) as other:
+        assert [other.torque_enabled(i) for i in env.ids] == [False] * len(env.ids)
+
+
+# ---------------------------------------------------------------------- faults (simulator)
+def test_silenced_servo_reported_after_bounded_retries(sim_env):
+    bus, sim = sim_env.bus, sim_env.sim
+    sim.faults.silence(2, 0.5)
+    t0 = time.monotonic()
+    s = bus.sync_read_state([1, 2])
+    elapsed = time.monotonic() - t0
+    assert 1 in s.positions and 2 not in s.positions and 2 not in s.velocities
+    (f,) = s.faults
+    assert (f.servo_id, f.kind) == (2, "timeout") and "4 attempts" in f.detail
+    assert f in bus.faults
+    assert elapsed < 4 * 0.015 + 0.1  # four attempts of ~10 ms, not the SDK's 34 ms each
+    time.sleep(0.5)
+    assert bus.sync_read_state([1, 2]).ok
+
+
+def test_corrupt_replies_retried_and_recovered(sim_env):
+    bus, sim = sim_env.bus, sim_env.sim
+    retries = bus.stats["retries"]
+    sim.faults.corrupt(count=2)
+    s = bus.sync_read_state([1, 2])
+    assert s.ok and sorted(s.positions) == [1, 2]
+    assert bus.stats["retries"] > retries and sim.faults.corrupted == 2
+    # single reads recover too
+    sim.faults.corrupt(count=1)
+    assert bus.read(1, ct.ADDR_PRESENT_TEMPERATURE, 1) == 35
+    # a servo whose every reply is damaged: corrupt fault, the other still read
+    sim.faults.corrupt(1.0, servo_id=2)
+    s = bus.sync_read_state([1, 2])
+    assert 1 in s.positions and [(f.servo_id, f.kind) for f in s.faults] == [(2, "corrupt")]
+    sim.faults.clear()
+
+
+def test_lost_and_late_replies(sim_env):
+    bus, sim = sim_env.bus, sim_env.sim
+    sim.faults.drop(0.3)
+    samples = [bus.sync_read_state([1, 2]) for _ in range(30)]
+    sim.faults.clear()
+    complete = sum(s.ok for s in samples)
+    assert complete >= 25  # a fault needs 4 losses in a row (p = 0.3^4 per servo)
+    assert all(set(s.positions) | {f.servo_id for f in s.faults} == {1, 2} for s in samples)
+    sim.faults.delay(100, servo_id=2)  # later than all attempts: reported as a timeout
+    s = bus.sync_read_state([1, 2])
+    assert [(f.servo_id, f.kind) for f in s.faults] == [(2, "timeout")] and 1 in s.positions
+    sim.faults.clear()
+    time.sleep(0.3)  # the simulator works off the queued requests
+    assert bus.sync_read_state([1, 2]).ok
+
+
+def test_servo_vanishes_mid_run(sim_env):
+    bus, sim = sim_env.bus, sim_env.sim
+    samples: list[BusSample] = []
+    stop = threading.Event()
+
+    def loop():
+        while not stop.is_set():
+            samples.append(bus.sync_read_state([1, 2]))
+            bus.sync_write_goal_positions({1: 100, 2: 100})
+
+    t = threading.Thread(target=loop)
+    t.start()
+    time.sleep(0.2)
+    t_vanish = time.monotonic_ns()
+    sim.faults.vanish(2)
+    time.sleep(0.3)
+    stop.set()
+    t.join(5)
+    before = [s for s in samples if s.t_request_ns < t_vanish - 5_000_000]
+    after = [s for s in samples if s.t_request_ns > t_vanish + 5_000_000]
+    assert before and after
+    assert all(s.ok for s in before)
+    assert all(1 in s.positions and 2 not in s.positions for s in after), [
+        (s.positions, s.faults) for s in after if 1 not in s.positions or 2 in s.positions]
+    assert all([(f.servo_id, f.kind) for f in s.faults] == [(2, "timeout")] for s in after)
+    with pytest.raises(ServoNotFoundError, match=rf"servo 2 silent on {bus.port}"):
+        bus.ping(2)
+    sim.faults.restore(2)
+    assert bus.sync_read_state([1, 2]).ok
+
+
+def test_overload_decoded_and_reboot(sim_env):
+    bus, sim = sim_env.bus, sim_env.sim
+    sim.faults.overload(1)
+    s = bus.sync_read_state([1, 2])
+    assert sorted(s.positions) == [1, 2]  # data still arrives
+    assert [(f.servo_id, f.kind, f.detail) for f in s.faults] == [(1, "hardware", "overload error")]
+    assert bus.read_hardware_error(1) == ["overload error"]
+    assert not bus.torque_enabled(1)  # shutdown
+    with pytest.raises(ServoError, match="servo 1 .*torque cannot be enabled: hardware error \\(overload error\\); reboot"):
+        bus.set_torque([1], True)
+    bus.reboot(1)
+    assert bus.read_hardware_error(1) == []
+    bus.set_torque([1], True)
+    assert bus.sync_read_state([1, 2]).ok
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_torque_off_after_signal(sig):
+    sim = SimulatedBus([SimServo(i, "mx-64") for i in (1, 2)])
+    port = sim.start()
+    script = textwrap.dedent(f"""
+        import sys, time
+        from hardware.dynamixel import DynamixelBus
+        bus = DynamixelBus({port!r})
+        bus.open()
+        bus.configure_extended_position([1, 2], profile_velocity=0, profile_acceleration=0)
+        print("ready", flush=True)
+        while True:
+            bus.sync_read_state([1, 2])
+            time.sleep(0.001)
+    """)
+    try:
+        proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True, cwd=os.getcwd())
+        assert proc.stdout.readline().strip() == "ready", proc.stderr.read()
+        assert sim.servo(1).torque_enabled and sim.servo(2).torque_enabled
+        time.sleep(0.05)
+        proc.send_signal(getattr(__import__("signal"), sig))
+        proc.wait(10)
+        assert not sim.servo(1).torque_enabled and not sim.servo(2).torque_enabled
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        sim.stop()
