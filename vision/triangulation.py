@@ -383,7 +383,9 @@ class Triangulated:
         ``"ray_rms_m"`` (midpoint with > 2 views: RMS distance to the rays), or
         ``"reproj_rms_px"`` (DLT / optimal / reprojection: RMS reprojection error over views).
     residual_kind : str, see ``residual``.
-    reproj_err_px : (N,) largest reprojection error over the views that saw the point [px].
+    reproj_err_px : (N,) largest reprojection error over the views that saw the point [px];
+        ``inf`` when the point lies behind one of those cameras (a wrong match), NaN when
+        the point is undetermined.
     n_views : (N,) number of views with a finite observation of each point.
     """
 
@@ -480,8 +482,11 @@ def triangulate_pixels(
     p[n_views < 2] = np.nan
     err = reprojection_errors(cameras, Ts, uvs, p)  # (V, N)
     with np.errstate(invalid="ignore"):
-        err_seen = np.where(seen, err, np.nan)
-        all_nan = ~np.any(np.isfinite(err_seen), 0)
+        # A point behind a camera that saw it has no reprojection: report inf, not NaN, so the
+        # max over views cannot hide it.
+        err_seen = np.where(seen, np.where(np.isfinite(err), err, np.inf), np.nan)
+        err_seen[:, ~np.isfinite(p).all(1)] = np.nan
+        all_nan = np.all(np.isnan(err_seen), 0)
         safe = np.where(all_nan[None], 0.0, err_seen)
         reproj_max = np.where(all_nan, np.nan, np.nanmax(safe, 0))
         if kind == "reproj_rms_px":

@@ -236,6 +236,17 @@ def test_triangulate_pixels_nan_handling():
         assert np.abs(three.p_world_m[[0, 1, 3]] - p[[0, 1, 3]]).max() < 1e-9
 
 
+def test_point_behind_a_camera_is_flagged_with_infinite_reprojection_error():
+    # Two cameras 1 m apart looking along +z; swapped observations make the rays meet behind them.
+    cam = CameraModel.from_fov(1000, 800, 1000.0)
+    Ts = [make_T(t=[0, 0, 0]), make_T(t=[1, 0, 0])]
+    c = np.array([[(1000 - 1) / 2, (800 - 1) / 2]])
+    uv = [c + [-100, 0], c + [100, 0]]
+    for m in ("midpoint", "dlt", "optimal"):
+        r = triangulate_pixels([cam] * 2, Ts, uv, m)
+        assert r.p_world_m[0, 2] == pytest.approx(-5.0) and r.reproj_err_px[0] == np.inf, m
+
+
 def test_noisy_triangulation_error_is_consistent_with_pixel_noise():
     rng = np.random.default_rng(11)
     cam, Ts = rig()
