@@ -102,6 +102,7 @@ _NOISE_CACHE: dict[int, np.ndarray] = {}
 _BG_CACHE: dict[tuple, np.ndarray] = {}
 _XY_CACHE: dict[tuple, np.ndarray] = {}
 _MAX_GRIDS = 8
+_GRID_STEP_PX = 4
 _MAX_MIPS = 256
 
 
@@ -123,11 +124,7 @@ def undistorted_grid(camera: CameraModel) -> tuple[np.ndarray, np.ndarray, tuple
         if hit is not None:
             _GRID_CACHE.move_to_end(key)
             return hit
-    w, h = camera.image_size
-    u, v = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
-    xy = camera.undistort_normalized(np.stack([u.ravel(), v.ravel()], -1))
-    a = np.ascontiguousarray(xy[:, 0].reshape(h, w), dtype=np.float32)
-    b = np.ascontiguousarray(xy[:, 1].reshape(h, w), dtype=np.float32)
+    a, b = _undistort_all_pixels(camera)
     box = (float(a.min()), float(a.max()), float(b.min()), float(b.max()))
     entry = (a, b, box)
     with _LOCK:
@@ -153,6 +150,50 @@ def _next_level(lv: _Level) -> _Level:
     # within 0.01 texel (bilinear sampling of the same level: 0.05 texel; lossless 2x2 halving
     # of hard edges sampled bilinearly aliases: 0.05 px RMS corner error, measured).
     return _Level(cv2.pyrDown(lv.texture), lv.scale / 2, lv.offset / 2, cv2.INTER_CUBIC)
+
+
+def _undistort_all_pixels(camera: CameraModel, step: int = _GRID_STEP_PX) -> tuple[np.ndarray, np.ndarray]:
+    """Undistorted normalised coords of every pixel: exact on a ``step``-px lattice, bicubic between.
+
+    Exact undistortion of all 2 Mpx costs ~2 s; the field is smooth (a low-order polynomial's
+    inverse), so bicubic interpolation from a 4-px lattice is exact to ~1e-9 (checked in
+    tests/vision/test_render.py).
+    """
+    w, h = camera.image_size
+    if step <= 1:
+        u, v = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
+        xy = camera.undistort_normalized(np.stack([u.ravel(), v.ravel()], -1))
+        return (np.ascontiguousarray(xy[:, 0].reshape(h, w), dtype=np.float32),
+                np.ascontiguousarray(xy[:, 1].reshape(h, w), dtype=np.float32))
+    # Lattice nodes at -step, 0, step, ... past the last pixel, so the 4x4 cubic support of every
+    # pixel lies on computed nodes.
+    nu = (w - 1) // step + 4
+    nv = (h - 1) // step + 4
+    gu, gv = np.meshgrid((np.arange(nu) - 1.0) * step, (np.arange(nv) - 1.0) * step)
+    xy = camera.undistort_normalized(np.stack([gu.ravel(), gv.ravel()], -1)).reshape(nv, nu, 2)
+    # Interpolate the deviation from the pinhole model (smaller, smoother), then add it back.
+    # Separable cubic Lagrange interpolation (exact for cubics; OpenCV's INTER_CUBIC is only
+    # exact for linear functions and leaves 0.008 px here).
+    Kinv = np.linalg.inv(camera.K)
+    dev = xy - np.stack([Kinv[0, 0] * gu + Kinv[0, 2], Kinv[1, 1] * gv + Kinv[1, 2]], -1)
+
+    def weights(n: int) -> tuple[np.ndarray, np.ndarray]:
+        p = np.arange(n)
+        k = p // step
+        t = (p % step) / step
+        w = np.stack([-t * (t - 1) * (t - 2) / 6, (t + 1) * (t - 1) * (t - 2) / 2,
+                      -(t + 1) * t * (t - 2) / 2, (t + 1) * t * (t - 1) / 6], -1)
+        return k, w
+
+    ku, wu = weights(w)
+    kv, wv = weights(h)
+    tmp = sum(dev[:, ku + i, :] * wu[None, :, i, None] for i in range(4))  # (nv, w, 2)
+    d = sum(tmp[kv + i, :, :] * wv[:, i, None, None] for i in range(4))  # (h, w, 2)
+    u = np.arange(w, dtype=float)
+    v = np.arange(h, dtype=float)
+    a = (d[..., 0] + (Kinv[0, 0] * u + Kinv[0, 2])[None, :]).astype(np.float32)
+    b = (d[..., 1] + (Kinv[1, 1] * v + Kinv[1, 2])[:, None]).astype(np.float32)
+    return np.ascontiguousarray(a), np.ascontiguousarray(b)
 
 
 def _mip_levels(texture: np.ndarray, level: int) -> list[_Level]:

@@ -1,0 +1,214 @@
+"""`stereotrack bench detect`: marker detection speed and corner accuracy on rendered frames.
+
+Times are wall-clock (median, p99) and this thread's CPU time (median; on a shared machine the
+CPU time is the better measure of the work). Frames of the crane-tip board at 4-6 m are rendered through the virtual rig's camera
+(1626x1236, fx = 2727 px, k1 = -0.1, mild tangential distortion; noise 2 DN, blur 0.7 px), so the
+true corner positions are known exactly (``CameraModel.project`` of the board corners). Detection
+is timed on the full frame and in a 300x300 region around the predicted tracked marker (its true
+centre plus a few pixels of prediction error), with and without sub-pixel refinement. Corner
+error is the Euclidean distance to the truth; RMS over all corners of the detected markers.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+DEFAULT_DIST = (-0.1, 0.05, 0.0005, -0.0003, 0.0)
+
+
+def register(sub, group) -> None:
+    bench = group("bench", "benchmarks (median, p99)")
+    p = bench.add_parser(
+        "detect",
+        help="marker detection: time per frame (full frame, 300x300 ROI) and corner RMS vs rendered truth",
+        description="Render crane-tip-board frames at 4-6 m, detect markers full-frame and in a 300x300 "
+        "ROI, with and without sub-pixel refinement; report median/p99 ms and corner RMS px.",
+    )
+    p.add_argument("--frames", type=int, default=40, help="rendered frames (default 40)")
+    p.add_argument("--roi-size", type=int, default=300, help="ROI side [px] (default 300)")
+    p.add_argument("--noise", type=float, default=2.0, help="sensor noise sigma [DN] (default 2)")
+    p.add_argument("--blur", type=float, default=0.7, help="optical blur sigma [px] (default 0.7)")
+    p.add_argument("--threads", type=int, default=1, help="OpenCV threads (default 1)")
+    p.add_argument("--seed", type=int, default=1, help="random seed (default 1)")
+    p.add_argument("--all-refine", action="store_true", help="also time contour and apriltag refinement")
+    p.add_argument("--sweep", action="store_true", help="also sweep the subpix window (accuracy only)")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    p.set_defaults(func=run)
+
+
+def bench_camera():
+    from vision.camera import CameraModel
+
+    K = np.array([[2727.0, 0, 812.5], [0, 2727.0, 617.5], [0, 0, 1]])
+    return CameraModel(K, np.array(DEFAULT_DIST), (1626, 1236))
+
+
+def random_board_pose(camera, board, rng, z_range=(4.0, 6.0), max_tilt_rad=0.45, margin_px=20.0):
+    """A ``T_cam_board`` with the whole board inside the image."""
+    from vision.transforms import exp_so3, make_T
+
+    w_m, h_m = board.size_m
+    outline = np.array([[0, 0, 0], [w_m, 0, 0], [w_m, h_m, 0], [0, h_m, 0]], float)
+    centre = np.array([w_m / 2, h_m / 2, 0])
+    for _ in range(1000):
+        z = rng.uniform(*z_range)
+        R = exp_so3(rng.uniform(-max_tilt_rad, max_tilt_rad, 3))
+        w, h = camera.image_size
+        uv = rng.uniform([0.1 * w, 0.1 * h], [0.9 * w, 0.9 * h])
+        ray = camera.unproject(uv[None])[0]
+        T = make_T(R, ray / ray[2] * z - R @ centre)
+        if camera.in_image(camera.project(outline @ R.T + T[:3, 3]), margin_px).all():
+            return T
+    raise RuntimeError("no board pose inside the image")
+
+
+def _stats(times_s, errs, cpu_s=None) -> dict:
+    t = np.asarray(times_s) * 1e3
+    c = np.asarray(cpu_s if cpu_s is not None else [], float) * 1e3
+    e = np.concatenate(errs).reshape(-1, 2) if errs else np.zeros((0, 2))
+    d = np.linalg.norm(e, axis=1)
+    return {
+        "median_ms": float(np.median(t)) if len(t) else None,
+        "p99_ms": float(np.percentile(t, 99)) if len(t) else None,
+        "cpu_median_ms": float(np.median(c)) if len(c) else None,
+        "rms_px": float(np.sqrt(np.mean(d**2))) if len(d) else None,
+        "max_px": float(d.max()) if len(d) else None,
+        "corners": int(len(d)),
+    }
+
+
+def run_bench(frames=40, roi_size=300, noise=2.0, blur=0.7, seed=1, all_refine=False, sweep=False, progress=None):
+    """Run the benchmark; returns the result dict (see module docstring)."""
+    from vision.boards import MarkerBoard
+    from vision.markers import MarkerDetector
+    from vision.render import Renderer, board_items
+
+    cam = bench_camera()
+    board = MarkerBoard()
+    t0 = time.perf_counter()
+    renderer = Renderer(cam)
+    init_s = time.perf_counter() - t0
+    rng = np.random.default_rng(seed)
+    refines = ["none", "subpix"] + (["contour", "apriltag"] if all_refine else [])
+    detectors = {r: MarkerDetector(board.dictionary, refine=r) for r in refines}
+    sweep_cfg = {}
+    if sweep:
+        for win in (3, 5, 7, 9, 11):
+            for rel in (0.3, 0.8):
+                sweep_cfg[f"subpix win={win} rel={rel}"] = MarkerDetector(
+                    board.dictionary, refine="subpix", cornerRefinementWinSize=win, relativeCornerRefinmentWinSize=rel
+                )
+    modes = {f"{m}/{r}": {"t": [], "c": [], "e": [], "found": 0, "expected": 0} for m in ("full", "roi") for r in refines}
+    sweep_res = {k: {"t": [], "e": [], "found": 0, "expected": 0} for k in sweep_cfg}
+    ids, corners_b = board.all_corners()
+    tracked = list(ids).index(board.tracked_id)
+    render_s, render_cpu_s = [], []
+    half = roi_size // 2
+    # Warm-up: mip chains, noise bank, OpenCV's first-call costs.
+    renderer.render(board_items(board, random_board_pose(cam, board, rng)), rng=rng)
+    it = range(frames) if progress is None else progress(range(frames))
+    for _ in it:
+        T = random_board_pose(cam, board, rng)
+        items = board_items(board, T)
+        ts, tc = time.perf_counter(), time.thread_time()
+        img = renderer.render(items, noise_sigma_dn=noise, blur_sigma_px=blur, rng=rng)
+        render_s.append(time.perf_counter() - ts)
+        render_cpu_s.append(time.thread_time() - tc)
+        truth = cam.project(corners_b.reshape(-1, 3) @ T[:3, :3].T + T[:3, 3]).reshape(-1, 4, 2)
+        centre = truth[tracked].mean(0) + rng.normal(0, 5.0, 2)  # tracker prediction error
+        roi = (int(round(centre[0])) - half, int(round(centre[1])) - half, roi_size, roi_size)
+        for r, det in detectors.items():
+            for mode in ("full", "roi"):
+                rec = modes[f"{mode}/{r}"]
+                ts, tc = time.perf_counter(), time.thread_time()
+                found = det.detect(img, roi=roi if mode == "roi" else None)
+                rec["t"].append(time.perf_counter() - ts)
+                rec["c"].append(time.thread_time() - tc)
+                want = range(len(ids)) if mode == "full" else [tracked]
+                rec["expected"] += len(want)
+                for j in want:
+                    c = found.corners_of(int(ids[j]))
+                    if c is not None:
+                        rec["found"] += 1
+                        rec["e"].append(c - truth[j])
+        for k, det in sweep_cfg.items():
+            rec = sweep_res[k]
+            found = det.detect(img)
+            rec["expected"] += len(ids)
+            for j in range(len(ids)):
+                c = found.corners_of(int(ids[j]))
+                if c is not None:
+                    rec["found"] += 1
+                    rec["e"].append(c - truth[j])
+
+    def summarise(recs):
+        out = {}
+        for k, rec in recs.items():
+            s = _stats(rec["t"], rec["e"], rec.get("c"))
+            s["detected"] = f"{rec['found']}/{rec['expected']}"
+            s["detection_rate"] = rec["found"] / max(rec["expected"], 1)
+            out[k] = s
+        return out
+
+    rt = np.asarray(render_s) * 1e3
+    result = {
+        "frames": frames,
+        "camera": {"image_size": list(cam.image_size), "fx_px": cam.fx, "dist": list(cam.dist)},
+        "noise_sigma_dn": noise,
+        "blur_sigma_px": blur,
+        "roi_px": [roi_size, roi_size],
+        "board": board.name,
+        "distance_m": [4.0, 6.0],
+        "renderer_init_s": init_s,
+        "render": {"median_ms": float(np.median(rt)), "p99_ms": float(np.percentile(rt, 99)),
+                   "cpu_median_ms": float(np.median(render_cpu_s) * 1e3)},
+        "modes": summarise(modes),
+    }
+    if sweep:
+        result["sweep"] = summarise(sweep_res)
+    return result
+
+
+def run(args) -> int:
+    import cv2
+    from tqdm import tqdm
+
+    from stereotrack.cli import print_json
+    from vision.errors import InputError
+
+    if args.frames < 1:
+        raise InputError(f"--frames must be >= 1, got {args.frames}")
+    if args.roi_size < 16:
+        raise InputError(f"--roi-size must be >= 16 px, got {args.roi_size}")
+    cv2.setNumThreads(max(1, args.threads))
+
+    def progress(x):
+        return tqdm(x, desc="frames", disable=args.json, leave=False)
+
+    res = run_bench(args.frames, args.roi_size, args.noise, args.blur, args.seed, args.all_refine, args.sweep, progress)
+    res["threads"] = args.threads
+    if args.json:
+        print_json(res)
+        return 0
+    print(
+        f"bench detect: {res['frames']} frames of the {res['board']} board at 4-6 m, "
+        f"{res['camera']['image_size'][0]}x{res['camera']['image_size'][1]} px, noise {res['noise_sigma_dn']} DN, "
+        f"blur {res['blur_sigma_px']} px, {args.threads} OpenCV thread(s)"
+    )
+    print(f"render: median {res['render']['median_ms']:.2f} ms, p99 {res['render']['p99_ms']:.2f} ms, "
+          f"CPU median {res['render']['cpu_median_ms']:.2f} ms per frame "
+          f"(renderer set-up {res['renderer_init_s']:.2f} s)")
+    hdr = f"{'mode/refine':<28}{'median ms':>10}{'p99 ms':>9}{'CPU ms':>9}{'RMS px':>9}{'max px':>9}{'detected':>11}"
+    for title, table in (("detection", res["modes"]), ("subpix window sweep (full frame)", res.get("sweep", {}))):
+        if not table:
+            continue
+        print(title)
+        print(hdr)
+        for k, s in table.items():
+            def f(v, fmt):
+                return format(v, fmt) if v is not None else "-"
+            print(f"{k:<28}{f(s['median_ms'], '10.2f')}{f(s['p99_ms'], '9.2f')}{f(s['cpu_median_ms'], '9.2f')}{f(s['rms_px'], '9.3f')}"
+                  f"{f(s['max_px'], '9.3f')}{s['detected']:>11}")
+    return 0
