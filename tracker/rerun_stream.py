@@ -179,6 +179,8 @@ class RerunPublisher:
     trail_s : length of the tip trail [s].
     jpeg_quality : JPEG quality of the logged images.
     recording_id : rerun recording id (default: a random one); it becomes the catalog segment id.
+    match_tolerance_ns : an offered frame is logged with the result whose capture time is within
+        this of its exposure time (half a frame period at 30 Hz is ~17 ms).
     """
 
     def __init__(
@@ -195,6 +197,7 @@ class RerunPublisher:
         batch_s: float = 0.2,
         trail_s: float = 5.0,
         jpeg_quality: int = 75,
+        match_tolerance_ns: int = 20_000_000,
     ) -> None:
         if image_every_n < 1:
             raise InputError(f"image_every_n must be >= 1, got {image_every_n}")
@@ -214,11 +217,16 @@ class RerunPublisher:
         self.batch_s = float(batch_s)
         self.trail_s = float(trail_s)
         self.jpeg_quality = int(jpeg_quality)
+        self.match_tolerance_ns = int(match_tolerance_ns)
         self.stats = PublisherStats()
         self.url: str | None = None
         self._queue: queue.Queue = queue.Queue(maxsize=int(max_queue))
         self._images: queue.Queue = queue.Queue(maxsize=4)
         self._image_calls = 0
+        self._frames: queue.Queue = queue.Queue(maxsize=8)  # offered camera frames (decimated)
+        self._frame_calls: dict[str, int] = {}
+        self._pending_frames: list = []
+        self._recent: collections.deque = collections.deque(maxlen=64)  # (frame, t_ns, detections, roi)
         self._last_index: tuple[int, int] | None = None
         self._trail: collections.deque = collections.deque()
         self._thread: threading.Thread | None = None
@@ -345,6 +353,26 @@ class RerunPublisher:
             return False
         return True
 
+    def offer_frame(self, frame) -> bool:
+        """Offer one camera frame (a :class:`hardware.cameras.Frame`: ``camera``,
+        ``t_exposure_ns``, ``image``) as it is read; never blocks. One in ``image_every_n`` per
+        camera is kept; the worker logs it at the stereo result whose capture time is nearest its
+        exposure (within ``match_tolerance_ns``), with that result's detections and ROI drawn.
+        :class:`ImageTap` calls this for every frame a source delivers."""
+        if self._thread is None or self._closed:
+            return False
+        cam = frame.camera
+        n = self._frame_calls.get(cam, 0)
+        self._frame_calls[cam] = n + 1
+        if n % self.image_every_n:
+            return False
+        try:
+            self._frames.put_nowait(frame)
+        except queue.Full:
+            self.stats.images_dropped += 1
+            return False
+        return True
+
     def log_text(self, text: str, level: str = "INFO", *, frame_index: int | None = None, t_ns: int | None = None) -> None:
         """An event line at ``meta/log`` (rare events only: it is logged from the caller's thread)."""
         if self._rec is None or self._closed:
@@ -465,6 +493,7 @@ class RerunPublisher:
                 if items:
                     self._send_results(items)
                 self._send_images(final=stop)
+                self._send_offered_frames(final=stop)
             except Exception as exc:  # a rerun hiccup must not kill the stream
                 self.stats.errors += 1
                 print(f"stereotrack: rerun publisher: {type(exc).__name__}: {exc}", file=sys.stderr)
@@ -478,6 +507,7 @@ class RerunPublisher:
         last_boom = None
         for r, tip_err_mm, truth in items:
             f, t = int(r.frame_index), int(r.t_ns)
+            self._recent.append((f, t, r.detections, r.roi_px))
             for cam, T in r.T_world_cam.items():
                 b.transform(f"world/{cam}", f, t, T)
             if r.tip_world_m is not None:
@@ -557,34 +587,87 @@ class RerunPublisher:
         self.stats.sent += len(items)
         self.stats.batches += 1
 
-    def _send_images(self, final: bool) -> None:
-        import cv2
-        import rerun as rr
+    def _send_offered_frames(self, final: bool) -> None:
+        """Log offered frames that match a recent result by time; drop those too old to match."""
+        while True:
+            try:
+                self._pending_frames.append(self._frames.get_nowait())
+            except queue.Empty:
+                break
+        if not self._pending_frames:
+            return
+        keep = []
+        newest = self._recent[-1][1] if self._recent else None
+        for fr in self._pending_frames:
+            best = None
+            for f, t, dets, rois in self._recent:
+                d = abs(t - int(fr.t_exposure_ns))
+                if d <= self.match_tolerance_ns and (best is None or d < best[0]):
+                    best = (d, f, t, dets, rois)
+            if best is not None:
+                _, f, t, dets, rois = best
+                cam = fr.camera
+                self._log_images(f, t, {cam: fr.image}, {cam: dets[cam]} if cam in (dets or {}) else {},
+                                 {cam: rois[cam]} if cam in (rois or {}) else {})
+            elif not final and (newest is None or int(fr.t_exposure_ns) > newest - 10 * self.match_tolerance_ns):
+                keep.append(fr)  # its result may still come
+        # a frame whose result never came (dropped pair) is discarded after ~10 tolerances
+        self._pending_frames = keep[-16:]
 
+    def _send_images(self, final: bool) -> None:
         while True:
             try:
                 f, t, frames, dets, rois = self._images.get_nowait()
             except queue.Empty:
                 return
-            with self._lock():
-                self._rec.set_time(FRAME_TIMELINE, sequence=f)
-                self._rec.set_time(CAPTURE_TIMELINE, duration=np.timedelta64(t, "ns"))
-                for cam, fr in frames.items():
-                    img = getattr(fr, "image", fr)
-                    ok, buf = cv2.imencode(".jpg", np.asarray(img), [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
-                    if not ok:
-                        continue
-                    self._rec.log(f"world/{cam}/image", rr.EncodedImage(contents=buf.tobytes(), media_type="image/jpeg"))
-                    d = dets.get(cam)
-                    if d is not None:
-                        ids, corners = (d.ids, d.corners_px) if hasattr(d, "ids") else d
-                        ids = np.asarray(ids).ravel()
-                        self._rec.log(
-                            f"world/{cam}/image/detections",
-                            rr.LineStrips2D(_corner_strips(corners), class_ids=ids.astype(np.uint16), radii=1.5),
-                        )
-                    roi = rois.get(cam)
+            self._log_images(f, t, frames, dets, rois)
+
+    def _log_images(self, f: int, t: int, frames: dict, dets: dict, rois: dict) -> None:
+        """JPEG-encode (OpenCV releases the GIL) and log images with their detections and ROI."""
+        import cv2
+        import rerun as rr
+
+        rec = self._rec
+        with self._lock():
+            rec.set_time(FRAME_TIMELINE, sequence=f)
+            rec.set_time(CAPTURE_TIMELINE, duration=np.timedelta64(t, "ns"))
+            for cam, fr in frames.items():
+                img = getattr(fr, "image", fr)
+                ok, buf = cv2.imencode(".jpg", np.asarray(img), [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
+                if not ok:
+                    continue
+                rec.log(f"world/{cam}/image", rr.EncodedImage(contents=buf.tobytes(), media_type="image/jpeg"))
+                d = dets.get(cam)
+                if d is not None:
+                    ids, corners = (d.ids, d.corners_px) if hasattr(d, "ids") else d
+                    ids = np.asarray(ids).ravel()
+                    rec.log(f"world/{cam}/image/detections",
+                            rr.LineStrips2D(_corner_strips(corners), class_ids=ids.astype(np.uint16), radii=1.5))
+                if cam in rois:
+                    roi = rois[cam]
                     if roi is not None:
                         x, y, w, h = roi
-                        self._rec.log(f"world/{cam}/image/roi", rr.Boxes2D(mins=[x, y], sizes=[w, h], colors=[[0, 200, 255]]))
-            self.stats.images_sent += 1
+                        rec.log(f"world/{cam}/image/roi", rr.Boxes2D(mins=[x, y], sizes=[w, h], colors=[[0, 200, 255]]))
+                    else:  # a full-frame search in this frame: no box
+                        rec.log(f"world/{cam}/image/roi", rr.Clear(recursive=False))
+        self.stats.images_sent += 1
+
+
+class ImageTap:
+    """Wraps a :class:`hardware.cameras.FrameSource`: every frame ``read()`` returns is also
+    offered to a :class:`RerunPublisher` (decimated there; the call costs microseconds). Any other
+    attribute is the wrapped source's, so the tracker uses the tap as the source itself.
+    """
+
+    def __init__(self, source, publisher: RerunPublisher) -> None:
+        self._source = source
+        self._publisher = publisher
+
+    def read(self, timeout_s: float = 1.0):
+        frame = self._source.read(timeout_s)
+        if frame is not None:
+            self._publisher.offer_frame(frame)
+        return frame
+
+    def __getattr__(self, name: str):
+        return getattr(self._source, name)

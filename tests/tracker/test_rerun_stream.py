@@ -295,3 +295,54 @@ def test_replay_serve_prints_url(written, capsys):
     s = json.loads(out)
     assert s["url"].startswith("rerun+http://") and s["url"].endswith("/proxy")
     assert s["frames"] == len(written[2])
+
+
+# ---------------------------------------------------------------------- frames offered by a tap
+class _FakeSource:
+    def __init__(self, cam, frames):
+        self.name = cam
+        self._frames = list(frames)
+        self.stats = "stats of the wrapped source"
+
+    def read(self, timeout_s=1.0):
+        return self._frames.pop(0) if self._frames else None
+
+
+def test_image_tap_matches_frames_to_results_by_time(tmp_path):
+    from hardware.cameras import Frame
+    from tracker.rerun_stream import ImageTap
+
+    path = tmp_path / "tap.rrd"
+    n = 40
+    period = 33_333_333
+    results = []
+    for i, r in enumerate(_results(n, seed=11)):
+        # each pair's detections differ, so a mismatched image/result pairing would show
+        ids = np.array([i])
+        corners = np.array([[[10 + i, 20], [30 + i, 20], [30 + i, 40], [10 + i, 40]]], float)
+        results.append(StereoResult(frame_index=i, t_ns=T0_NS + i * period, T_world_cam=r.T_world_cam,
+                                    angles_rad=r.angles_rad, detections={"cam0": (ids, corners)},
+                                    roi_px={"cam0": (i, i, 100, 100)}))
+    img = np.zeros((120, 160), np.uint8)
+    # exposures 3 ms off the pair time (the pair time is the mean of the two cameras')
+    frames = [Frame(camera="cam0", seq=i, t_exposure_ns=T0_NS + i * period + 3_000_000, image=img) for i in range(n)]
+    pub = RerunPublisher(record_path=path, image_every_n=5)
+    pub.start(None)
+    tap = ImageTap(_FakeSource("cam0", frames), pub)
+    assert tap.stats == "stats of the wrapped source" and tap.name == "cam0"
+    for r in results:
+        assert tap.read() is not None  # the frame is read before its result exists
+        pub.publish(r)
+        time.sleep(0.002)
+    pub.close()
+    rec = read_recording(path, contents=["/world/cam0/image/**"])
+    det = rec["world/cam0/image/detections"]
+    np.testing.assert_array_equal(det.frame, np.arange(0, n, 5))
+    for f, strip, cls in zip(det.frame, det.rows("strips"), det.rows("class_ids"), strict=True):
+        assert cls[0] == f
+        assert strip[0][0][0] == pytest.approx(10 + f)
+    roi = rec["world/cam0/image/roi"]
+    np.testing.assert_array_equal(roi.frame, np.arange(0, n, 5))
+    img_es = read_recording(path, contents="/world/cam0/image")["world/cam0/image"]
+    np.testing.assert_array_equal(img_es.frame, np.arange(0, n, 5))
+    np.testing.assert_array_equal(img_es.capture_time_ns, T0_NS + np.arange(0, n, 5) * period)
