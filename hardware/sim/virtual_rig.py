@@ -232,9 +232,8 @@ class VirtualRig:
             self.scene.add("tip_board", self.boards["tip_board"], lambda t: self.crane.T_world_board(t),
                            present="tip_board" in present, px_per_m=3000.0)
         if "length_bar" in self.boards:
-            lb = scfg.get("length_bar") or {}
-            self.place_length_bar(lb.get("observation_angle_deg", 0.0), orientation=lb.get("orientation", "horizontal"),
-                                  radius_m=lb.get("radius_m", 4.0), height_m=lb.get("height_m", 0.0),
+            self._scene_cfg = scfg
+            self.place_length_bar((scfg.get("length_bar") or {}).get("observation_angle_deg", 0.0),
                                   present="length_bar" in present)
         if "cross" in self.boards:
             # the world frame IS the cross's frame
@@ -254,6 +253,8 @@ class VirtualRig:
                 on_frame=self._make_recorder(tg), seed=seed + 101 + len(self.cameras),
             )
         self._gimbal_of_camera = {tg.model.camera: g for g, tg in self.gimbals.items()}
+        #: if set, :meth:`stop` writes the run's truth there (npz + json), beside the run's outputs
+        self.truth_path: Path | None = None
         self._started = False
         self._lock = threading.Lock()
 
@@ -263,9 +264,16 @@ class VirtualRig:
         """The virtual rig with the imperfections of a YAML file (default: the shipped one)."""
         return cls(load_config(path), where=str(path), **kw)
 
-    def place_length_bar(self, observation_angle_deg: float, *, orientation: str = "horizontal", radius_m: float = 4.0,
-                         height_m: float = 0.0, present: bool = True) -> np.ndarray:
-        """Put the length bar at an observation angle around the midpoint between the gimbals (seed Table 1)."""
+    def place_length_bar(self, observation_angle_deg: float, *, orientation: str | None = None, radius_m: float | None = None,
+                         height_m: float | None = None, present: bool = True) -> np.ndarray:
+        """Put the length bar at an observation angle around the midpoint between the gimbals (seed Table 1).
+
+        Unset options come from the YAML ``scene.length_bar``. Returns T_world_bar.
+        """
+        lb = self._scene_cfg.get("length_bar") or {}
+        orientation = orientation or lb.get("orientation", "horizontal")
+        radius_m = lb.get("radius_m", 5.5) if radius_m is None else radius_m
+        height_m = lb.get("height_m", 1.5) if height_m is None else height_m
         mid = np.mean([g.model.T_world_gimbal[:3, 3] for g in self.gimbals.values()], axis=0)
         T = length_bar_pose(self.boards["length_bar"], mid, np.deg2rad(float(observation_angle_deg)), radius_m=float(radius_m),
                             height_m=float(height_m), orientation=orientation)
@@ -316,7 +324,15 @@ class VirtualRig:
         for c in self.cameras.values():
             c.start()
 
+    def prerender(self, n_frames: int, *, replay_rate_hz: float | None = None) -> None:
+        """Benchmark mode: every camera renders ``n_frames`` now (gimbals where they are, crane
+        moving as scripted) and then replays them at ``replay_rate_hz`` once started. Replayed
+        frames carry fresh timestamps; their truth is not recorded (throughput only)."""
+        for c in self.cameras.values():
+            c.prerender(n_frames, replay_rate_hz=replay_rate_hz)
+
     def stop(self) -> None:
+        """Stop the cameras and the bus; save the truth if :attr:`truth_path` is set."""
         for c in self.cameras.values():
             try:
                 c.stop()
@@ -326,6 +342,8 @@ class VirtualRig:
             if self._started:
                 self.bus.stop()
                 self._started = False
+        if self.truth_path is not None:
+            self.save_truth(self.truth_path)
 
     def __enter__(self) -> VirtualRig:
         return self.start()

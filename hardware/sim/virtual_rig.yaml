@@ -133,8 +133,9 @@ scene:
   present: [tip_board]             # tip_board | length_bar | cross | axis_pattern_gimbal0 | axis_pattern_gimbal1
   length_bar:
     observation_angle_deg: 0.0     # around the midpoint between the gimbals, + = to the right (+x)
-    radius_m: 4.0                  # horizontal distance from that midpoint (4 m: at the cross)
-    height_m: 0.0                  # height of the bar centre in the world
+    radius_m: 5.5                  # horizontal distance from that midpoint (0 deg: 1.5 m behind the cross;
+                                   # +-80 deg still ~3.5 m from the nearer camera, so the bar fits its view)
+    height_m: 1.5                  # height of the bar centre in the world (above the cross mast)
     orientation: horizontal        # horizontal | vertical
   axis_pattern:
     distance_m: 2.0                # in front of the gimbal along its home viewing direction
