@@ -85,20 +85,28 @@ class ProcedureResult:
     board_views: list = field(default_factory=list)
 
 
-def _chessboard_poses(n: int, board_size_m, rng) -> list[np.ndarray]:
-    """T_cam_board poses that tile the image and tilt the board (the technician's moves)."""
-    w, h = board_size_m
+def _chessboard_poses(n: int, board, rng) -> list[np.ndarray]:
+    """T_cam_board poses that tile the image and tilt the board (the technician's moves).
+
+    Poses whose corners would leave the image of the data-sheet camera (12 mm, 4.4 um, centred)
+    are skipped, as a technician watching the live view would.
+    """
+    P = board.object_points()
+    centre = P.mean(0)
+    nominal = CameraModel.from_fov(1626, 1236, NOMINAL_F_PX)
     out = []
-    grid = [(x, y) for y in (-0.22, 0.0, 0.22) for x in (-0.3, 0.0, 0.3)]
+    grid = [(x, y) for y in (-0.06, 0.0, 0.06) for x in (-0.09, 0.0, 0.09)]
     k = 0
-    while len(out) < n:
+    while len(out) < n and k < 50 * n:
         x, y = grid[k % len(grid)]
-        d = 1.35 + 0.35 * ((k // len(grid)) % 2)
-        rx, ry = rng.uniform(-30, 30), rng.uniform(-30, 30)
-        R = exp_so3(np.radians([rx, ry, rng.uniform(-10, 10)]))
+        d = 1.55 + 0.3 * ((k // len(grid)) % 2)
+        R = exp_so3(np.radians([rng.uniform(-28, 28), rng.uniform(-28, 28), rng.uniform(-10, 10)]))
         c = np.array([x * d, y * d, d])
-        out.append(make_T(R, c - R @ np.array([w / 2, h / 2, 0.0])))
+        T = make_T(R, c - R @ centre)
         k += 1
+        uv = nominal.project(P @ T[:3, :3].T + T[:3, 3])
+        if np.all(nominal.in_image(uv, 40.0)):
+            out.append(T)
     return out
 
 
@@ -107,12 +115,9 @@ def capture_intrinsics(cap: Capturer, stage: SimStage, cam: str, source, board, 
     """Step 1 on the virtual rig: a chessboard held at varied poses in front of the camera."""
     from calibration.intrinsics import ViewObservation
 
-    w = (board.cols + 1) * board.square_m
-    h = (board.rows + 1) * board.square_m
-    # the board frame's origin is the texture corner; inner corners start one square in
     views = []
     size = None
-    for k, T in enumerate(_chessboard_poses(n_views, (w, h), rng)):
+    for k, T in enumerate(_chessboard_poses(n_views, board, rng)):
         stage.hold_board_in_front(cam, board, T)
         t = time.monotonic_ns()
         f = cap.grab(source, t)
