@@ -58,6 +58,7 @@ class SourceStats:
     produced: int = 0  # frames the source produced (delivered + dropped + still queued)
     last_error: str | None = None
     reason: str | None = None  # why it stopped
+    skipped: int = 0  # exposure slots a simulated camera skipped because rendering fell behind
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
@@ -116,6 +117,9 @@ class FrameSource:
         return self
 
     def stop(self, timeout_s: float = 2.0) -> None:
+        with self._lock:
+            if not self._stopped and self._reason is None:
+                self._reason = "stop() called"
         self._stop_event.set()
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout_s)

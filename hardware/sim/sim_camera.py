@@ -21,7 +21,7 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -42,6 +42,7 @@ class SimCameraSettings:
     background_dn: float = 60.0
     motion_blur_samples: int = 3
     queue_size: int = 2
+    synchronized: bool = False  # cameras of one rig expose on common frame slots (hardware trigger)
 
     def __post_init__(self) -> None:
         if not self.frame_rate_hz > 0:
@@ -62,6 +63,7 @@ class SimCameraSettings:
             background_dn=float(d.get("background_dn", 60.0)),
             motion_blur_samples=int(d.get("motion_blur_samples", 3)),
             queue_size=int(d.get("queue_size", 2)),
+            synchronized=bool(d.get("synchronized", False)),
         )
 
 
@@ -126,6 +128,8 @@ class SimCameraSource(FrameSource):
         self.render_ms: list[float] = []  # recent render times (bounded)
         self._prerendered: list[np.ndarray] | None = None
         self.replay_rate_hz: float | None = None
+        #: start of the first exposure (monotonic ns); None = one frame period after start()
+        self.first_exposure_ns: int | None = None
 
     # -------------------------------------------------------------- rendering
     @property
@@ -176,7 +180,7 @@ class SimCameraSource(FrameSource):
 
     @property
     def stats(self) -> SourceStats:
-        return super().stats
+        return replace(super().stats, skipped=self._skipped)
 
     # -------------------------------------------------------------- benchmark mode
     def prerender(self, n_frames: int, *, t0_ns: int | None = None, replay_rate_hz: float | None = None) -> None:
@@ -205,7 +209,7 @@ class SimCameraSource(FrameSource):
         period = int(1e9 / s.frame_rate_hz)
         exp_ns = int(s.exposure_s * 1e9)
         jitter_ns = s.timestamp_jitter_s * 1e9
-        t_next = self.clock() + period  # first exposure starts one period after start()
+        t_next = self.first_exposure_ns if self.first_exposure_ns is not None else self.clock() + period
         while not self._stop_event.is_set():
             if self._killed.is_set():
                 self._mark_stopped("killed (fault injection)")

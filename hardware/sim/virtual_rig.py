@@ -321,6 +321,10 @@ class VirtualRig:
         # build every renderer first (~2 s each) so the cameras start together
         for c in self.cameras.values():
             _ = c.renderer
+        if self.camera_settings.synchronized:
+            t0 = time.monotonic_ns() + int(0.05e9)
+            for c in self.cameras.values():
+                c.first_exposure_ns = t0
         for c in self.cameras.values():
             c.start()
 
@@ -406,7 +410,7 @@ class VirtualRig:
                       "motion_history": self.crane.motion_history()},
             "scene": {"present": self.scene.present(),
                       "poses_now": {n: self.scene.pose(n, time.monotonic_ns()).tolist() for n in self.scene.names}},
-            "cameras": {k: {"skipped": c.skipped, **c.stats.to_dict()} for k, c in self.cameras.items()},
+            "cameras": {k: c.stats.to_dict() for k, c in self.cameras.items()},
         }
 
     def save_truth(self, path: str | Path) -> tuple[Path, Path]:

@@ -42,6 +42,8 @@ camera_defaults:
   background_dn: 60.0
   motion_blur_samples: 3           # poses sampled over the exposure (1 = no motion blur)
   queue_size: 2                    # bounded frame queue: drop oldest
+  synchronized: false              # true: both cameras expose on common slots (hardware trigger);
+                                   # false: free-running, independent phases (the seed's setup)
 
 servo_defaults:
   gear_ratio: 3.0                  # extra reduction: 4096 * 3 = 12288 ticks per gimbal turn

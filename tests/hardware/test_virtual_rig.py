@@ -145,3 +145,29 @@ def test_scripted_slew_moves_the_tip(config):
         assert np.linalg.norm(p) == pytest.approx(3.83, abs=0.02)
     finally:
         vr.stop()
+
+
+@pytest.mark.parametrize("synchronized", [True, False])
+def test_camera_trigger_modes(config, synchronized):
+    import copy
+
+    cfg = copy.deepcopy(config)
+    cfg["camera_defaults"]["synchronized"] = synchronized
+    vr = VirtualRig(cfg, boards={})
+    vr.start(motion=False)
+    try:
+        for _ in range(6):
+            for src in vr.cameras.values():
+                assert src.read(timeout_s=2.0) is not None
+    finally:
+        vr.stop()
+    t0 = {f.t_true_ns for f in vr.truth.frames("cam0")}
+    t1 = {f.t_true_ns for f in vr.truth.frames("cam1")}
+    common = t0 & t1
+    if synchronized:
+        assert len(common) >= 4  # the same exposure slots (stamps still jitter independently)
+    else:
+        assert not common
+    for cam in ("cam0", "cam1"):
+        st = vr.cameras[cam].stats
+        assert st.stopped and st.reason == "stop() called" and st.produced >= 6
