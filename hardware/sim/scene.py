@@ -381,15 +381,25 @@ def length_bar_pose(bar, midpoint_world_m: np.ndarray, observation_angle_rad: fl
     return pose_facing(c_b, u_b, centre, axis_w, towards)
 
 
-def pattern_in_front_of(board, T_world_gimbal: np.ndarray, *, distance_m: float = 2.0, height_m: float = 0.17) -> np.ndarray:
-    """T_world_board of a calibration pattern ``distance_m`` in front of a gimbal (along its home
-    viewing direction, gimbal +y) at ``height_m`` above the gimbal base, facing the gimbal; the
-    pattern's centre (mean of its marker corners) is on that line, rows vertical."""
+def Rx(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def pattern_in_front_of(board, T_world_gimbal: np.ndarray, *, distance_m: float = 2.0, height_m: float = 0.17,
+                        azimuth_rad: float = 0.0, elevation_rad: float = 0.0) -> np.ndarray:
+    """T_world_board of a calibration pattern ``distance_m`` from a point ``height_m`` above the
+    gimbal base, facing it, in the direction (azimuth, elevation) of the gimbal frame: azimuth 0 =
+    the home viewing direction (gimbal +y), positive to the left (about +z, like a positive pan);
+    elevation positive up. The pattern's centre (mean of its marker corners) is on that line, its
+    rows running "down" perpendicular to the line in the vertical plane."""
     _, c = _marker_centres(board)
     centre_b = c.mean(axis=0)
-    # board x = gimbal x (right), board y = -gimbal z (down), board z = gimbal y (away from the gimbal)
-    R_g_b = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
-    T_g_b = make_T(R_g_b, np.array([0.0, distance_m, height_m]) - R_g_b @ centre_b)
+    # at az = el = 0: board x = gimbal x (right), board y = -gimbal z (down), board z = gimbal y (away)
+    R_dir = Rz(float(azimuth_rad)) @ Rx(float(elevation_rad))
+    R_g_b = R_dir @ np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+    centre_g = np.array([0.0, 0.0, height_m]) + R_dir @ np.array([0.0, distance_m, 0.0])
+    T_g_b = make_T(R_g_b, centre_g - R_g_b @ centre_b)
     return np.asarray(T_world_gimbal, float) @ T_g_b
 
 

@@ -160,6 +160,14 @@ def test_pattern_in_front_of_gimbal():
     centre_g = apply_T(invert_T(T_wg) @ T, corners.reshape(-1, 3).mean(0))
     assert np.allclose(centre_g, [0, 2.0, 0.17], atol=1e-12)
     assert np.allclose((invert_T(T_wg) @ T)[:3, 2], [0, 1, 0])  # board z points away from the gimbal
+    # off to the left and up: still facing the point it is placed around
+    T = pattern_in_front_of(b, T_wg, distance_m=2.0, height_m=0.17, azimuth_rad=0.5, elevation_rad=0.3)
+    T_g = invert_T(T_wg) @ T
+    centre_g = apply_T(T_g, corners.reshape(-1, 3).mean(0))
+    d = np.array([-np.sin(0.5) * np.cos(0.3), np.cos(0.5) * np.cos(0.3), np.sin(0.3)])
+    assert np.allclose(centre_g, [0, 0, 0.17] + 2.0 * d, atol=1e-12)
+    assert np.allclose(T_g[:3, 2], d, atol=1e-12)
+    assert abs(T_g[2, 0]) < 1e-12  # rows stay in the vertical plane: board x horizontal
 
 
 def test_scene_presence_and_occlusion():
