@@ -236,7 +236,9 @@ def calibrate_views(
     img = [np.ascontiguousarray(v.corners_px, np.float32).reshape(-1, 1, 2) for v in views]
     try:
         rms, K, dist, rvecs, tvecs, std_int, _std_ext, per_view = cv2.calibrateCameraExtended(
-            obj, img, tuple(int(s) for s in image_size), None, None, flags=flags
+            obj, img, tuple(int(s) for s in image_size), None, None, flags=flags,
+            # OpenCV's default stops after 30 iterations; the rational model sometimes needs more.
+            criteria=(cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, np.finfo(float).eps),
         )
     except cv2.error as exc:
         raise EstimationError(f"OpenCV calibration failed on '{where}': {exc.err}") from None

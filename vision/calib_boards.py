@@ -35,6 +35,9 @@ DEFAULT_SUBPIX_HALF_WIN_PX = 5
 # A window wider than about 0.4 of the corner spacing reaches the neighbouring corners and pulls
 # the estimate off (OpenCV's (11, 11) on a board with 22 px squares moves corners by up to 6 px).
 _MAX_WIN_FRACTION_OF_SPACING = 0.4
+# OpenCV's defaults plus FAST_CHECK: same corners, but a frame without a board (live capture)
+# is rejected in ~0.1 s instead of up to a minute on a cluttered 1280x960 image.
+_CLASSIC_FLAGS = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK
 # Longer image side above which the classic detector searches a shrunk copy first.
 MAX_DETECT_PX = 1000
 
@@ -211,10 +214,10 @@ class Chessboard:
     def _find_coarse(self, gray: np.ndarray, max_detect_px: int) -> np.ndarray | None:
         scale = max(gray.shape) / float(max_detect_px) if max_detect_px else 1.0
         if scale <= 1.0:
-            found, corners = cv2.findChessboardCorners(gray, self.pattern_size)
+            found, corners = cv2.findChessboardCorners(gray, self.pattern_size, flags=_CLASSIC_FLAGS)
             return corners if found else None
         small = cv2.resize(gray, None, fx=1.0 / scale, fy=1.0 / scale, interpolation=cv2.INTER_AREA)
-        found, corners = cv2.findChessboardCorners(small, self.pattern_size)
+        found, corners = cv2.findChessboardCorners(small, self.pattern_size, flags=_CLASSIC_FLAGS)
         if not found:
             return None
         fx = gray.shape[1] / small.shape[1]
