@@ -7,9 +7,14 @@ also when a region of interest was searched.
 
 Sub-pixel refinement (``refine=``):
 
-* ``"subpix"`` (default): OpenCV's CORNER_REFINE_SUBPIX (``cv2.cornerSubPix`` on each corner)
-  with the window, iteration count and accuracy tuned on rendered frames (see
-  :data:`SUBPIX_TUNING` and ``stereotrack bench detect``).
+* ``"subpix"`` (default): ``cv2.cornerSubPix`` on each marker's corners with a window scaled to
+  the marker's module (cell) size, :data:`SUBPIX_WINDOW_MODULES` modules, capped at
+  :data:`SUBPIX_MAX_HALF_WIN_PX`; a corner that fails (cornerSubPix returns the start point when
+  it wanders out of its window, which happens when the window reaches the inner cells of small
+  markers) is retried with half the window. Tuned on rendered frames with ``stereotrack bench
+  detect --sweep``.
+* ``"opencv-subpix"``: OpenCV's own CORNER_REFINE_SUBPIX with :data:`SUBPIX_TUNING` (one fixed
+  window rule for all markers and no retry: small markers' corners can stay unrefined).
 * ``"contour"``: CORNER_REFINE_CONTOUR (lines fitted to the marker contour pixels).
 * ``"apriltag"``: CORNER_REFINE_APRILTAG (AprilTag's quad fitting).
 * ``"none"``: the polygon corners of the thresholded contour (biased by about half a pixel).
@@ -36,12 +41,18 @@ PREDEFINED_DICTIONARIES: dict[str, int] = {
 
 REFINE_METHODS: dict[str, int] = {
     "none": cv2.aruco.CORNER_REFINE_NONE,
-    "subpix": cv2.aruco.CORNER_REFINE_SUBPIX,
+    "subpix": cv2.aruco.CORNER_REFINE_NONE,  # our own cornerSubPix pass, see detect()
+    "opencv-subpix": cv2.aruco.CORNER_REFINE_SUBPIX,
     "contour": cv2.aruco.CORNER_REFINE_CONTOUR,
     "apriltag": cv2.aruco.CORNER_REFINE_APRILTAG,
 }
 
-#: DetectorParameters used with ``refine="subpix"`` unless overridden by ``**tuning``.
+#: Half window of the "subpix" pass, in modules of the marker, and its cap [px].
+SUBPIX_WINDOW_MODULES = 0.8
+SUBPIX_MAX_HALF_WIN_PX = 9
+_SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 0.01)
+
+#: DetectorParameters used with ``refine="opencv-subpix"`` unless overridden by ``**tuning``.
 #: Chosen with ``stereotrack bench detect --sweep`` on rendered 4-6 m crane-tip-board frames
 #: (noise 2 DN, blur 0.7 px).
 #: The window half-size is min(cornerRefinementWinSize, relative * module px): a window of
@@ -169,7 +180,9 @@ class MarkerDetector:
     >>> found.ids, found.corners_px.shape                           # doctest: +SKIP
     """
 
-    def __init__(self, dictionary: str | cv2.aruco.Dictionary = "DICT_4X4_250", refine: str = "subpix", **tuning):
+    def __init__(self, dictionary: str | cv2.aruco.Dictionary = "DICT_4X4_250", refine: str = "subpix",
+                 *, window_modules: float = SUBPIX_WINDOW_MODULES, max_half_win_px: int = SUBPIX_MAX_HALF_WIN_PX,
+                 **tuning):
         if refine not in REFINE_METHODS:
             raise InputError(f"unknown corner refinement {refine!r}; valid: {', '.join(REFINE_METHODS)}")
         self.dictionary = get_dictionary(dictionary)
@@ -177,7 +190,7 @@ class MarkerDetector:
         self.refine = refine
         params = cv2.aruco.DetectorParameters()
         params.cornerRefinementMethod = REFINE_METHODS[refine]
-        settings = dict(SUBPIX_TUNING) if refine == "subpix" else {}
+        settings = dict(SUBPIX_TUNING) if refine == "opencv-subpix" else {}
         settings.update(tuning)
         for key, value in settings.items():
             if key.startswith("_") or not hasattr(params, key) or callable(getattr(params, key)):
@@ -188,6 +201,8 @@ class MarkerDetector:
             except (TypeError, ValueError) as exc:
                 raise InputError(f"detector parameter {key}={value!r}: {exc}") from None
         self.params = params
+        self.window_modules = float(window_modules)
+        self.max_half_win_px = int(max_half_win_px)
         self._detector = cv2.aruco.ArucoDetector(self.dictionary, params)
 
     def detect(self, image: np.ndarray, roi: tuple[int, int, int, int] | None = None) -> MarkerDetection:
@@ -221,7 +236,38 @@ class MarkerDetector:
             return MarkerDetection.empty()
         ids = np.asarray(ids, dtype=int).ravel()
         c = np.asarray(corners, dtype=float).reshape(-1, 4, 2)
+        if self.refine == "subpix":
+            c = self._refine(img, c)
         c[..., 0] += x0
         c[..., 1] += y0
         order = np.argsort(ids, kind="stable")
         return MarkerDetection(ids[order], c[order])
+
+    def _refine(self, img: np.ndarray, corners: np.ndarray) -> np.ndarray:
+        """cornerSubPix per marker with a module-scaled window; halve the window on failure."""
+        cells = self.dictionary.markerSize + 2
+        out = corners.copy()
+        rows, cols = img.shape
+        for m in range(len(corners)):
+            quad = corners[m]
+            side_px = np.linalg.norm(quad - np.roll(quad, 1, axis=0), axis=1).mean()
+            module_px = side_px / cells
+            win = int(np.clip(round(self.window_modules * module_px), 1, self.max_half_win_px))
+            todo = np.arange(4)
+            start = quad.astype(np.float32)
+            while len(todo) and win >= 1:
+                pts = start[todo].reshape(-1, 1, 2).copy()
+                # The window must stay inside the image.
+                inside = ((pts[:, 0, 0] >= win + 1) & (pts[:, 0, 0] <= cols - win - 2)
+                          & (pts[:, 0, 1] >= win + 1) & (pts[:, 0, 1] <= rows - win - 2))
+                if inside.any():
+                    ref = cv2.cornerSubPix(img, pts[inside].copy(), (win, win), (-1, -1), _SUBPIX_CRITERIA).reshape(-1, 2)
+                    moved = np.any(ref != pts[inside].reshape(-1, 2), axis=1)
+                    idx = todo[inside]
+                    out[m, idx[moved]] = ref[moved]
+                    done = set(idx[moved].tolist())
+                else:
+                    done = set()
+                todo = np.array([i for i in todo if i not in done], dtype=int)
+                win //= 2
+        return out

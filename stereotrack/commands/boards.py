@@ -58,7 +58,8 @@ def run(args) -> int:
     if hasattr(board, "print_sheets"):
         sheets = board.print_sheets()
         for sheet in sheets:
-            path = out if len(sheets) == 1 else out.with_name(f"{out.stem}_{sheet.name}{out.suffix}")
+            suffix = sheet.name.removeprefix(f"{board.name}-")
+            path = out if len(sheets) == 1 else out.with_name(f"{out.stem}_{suffix}{out.suffix}")
             if ext == ".svg":
                 try:
                     path.write_text(sheet_svg(sheet))
