@@ -60,6 +60,15 @@ class Capturer:
         self.approach_margin_deg = approach_margin_deg
         self.progress = progress
         self.n_frames = 0
+        self._last_goal: dict[int, int] = {}
+
+    def activate(self, sources: list, all_sources: list) -> None:
+        """Run only the camera sources a step needs (a rendered camera costs CPU even when unread)."""
+        for src in all_sources:
+            if not any(src is s for s in sources):
+                src.stop()
+        for src in sources:
+            src.start()
 
     # ------------------------------------------------------------------ motion
     def read_ticks(self, ids) -> dict[int, int]:
@@ -73,6 +82,7 @@ class Capturer:
         """Write goals, wait until every servo is within tolerance and still; (ticks, t_still_ns)."""
         goals = {int(k): int(v) for k, v in goals.items()}
         self.bus.sync_write_goal_positions(goals)
+        self._last_goal.update(goals)
         t_end = time.monotonic() + self.settle_timeout_s
         still = 0
         last = None
@@ -91,7 +101,15 @@ class Capturer:
 
     def move_from_side(self, goals: dict[int, int], approach: dict[int, int], tpd: dict[int, float]):
         """Pre-position ``approach_margin_deg`` before each goal (against ``approach``), then move."""
-        pre = {i: int(g - approach.get(i, 0) * self.approach_margin_deg * tpd[i]) for i, g in goals.items()}
+        pre = {}
+        for i, g in goals.items():
+            a = approach.get(i, 0)
+            last = self._last_goal.get(i)
+            # already arriving from the approach side (e.g. the next stop of a sweep): no detour
+            if a == 0 or (last is not None and (g - last) * a >= self.approach_margin_deg * tpd[i] * 0.5):
+                pre[i] = g
+            else:
+                pre[i] = int(g - a * self.approach_margin_deg * tpd[i])
         if any(pre[i] != goals[i] for i in goals):
             self.move(pre)
         return self.move(goals)

@@ -151,148 +151,333 @@ def _tracked_first_guess(cap: Capturer, gios, models, cams, tip_geo: PatternGeom
     return X[0]
 
 
+class PromptStage:
+    """The technician on a real rig: prints what to do and waits for Enter (stdin)."""
+
+    def __init__(self, stream=sys.stderr):
+        self.stream = stream
+
+    def _ask(self, msg: str) -> None:
+        print(f"calibration: {msg} -- press Enter when done", file=self.stream, flush=True)
+        sys.stdin.readline()
+
+    def show(self, names: list[str]) -> None:
+        if names:
+            self._ask(f"make only these objects visible to the cameras: {', '.join(names)}")
+
+    def hold_board_in_front(self, cam: str, board, T_cam_board, name: str = "calib_board") -> None:
+        d = T_cam_board[2, 3]
+        self._ask(f"hold the {board.spec()} board about {d:.1f} m in front of {cam}, tilted, at a new image region")
+
+    def crane_to(self, which: str, value_rad: float) -> None:
+        self._ask(f"move the crane {which} joint to {np.degrees(value_rad):.1f} deg and keep it still")
+
+
+class CalibrationSession:
+    """One calibration session on a rig: the bus, the cameras, the stage, and each step's results.
+
+    ``CalibrationSession.virtual()`` starts the virtual rig; ``CalibrationSession.real(port,
+    sources)`` uses a real bus and camera sources with a :class:`PromptStage`.
+    """
+
+    def __init__(self, bus, sources: dict[str, object], stage, *, settings: ProcedureSettings | None = None,
+                 initial: Rig | None = None, show_progress: bool = True, seed: int = 0, log=None,
+                 baudrate: int = 1_000_000, closer=None):
+        from tqdm import tqdm
+
+        self.s = settings or ProcedureSettings()
+        self.bus = bus
+        self.stage = stage
+        self.initial = initial
+        self.rng = np.random.default_rng(seed)
+        self.log = log or ((lambda msg: print(msg, file=sys.stderr)) if show_progress else (lambda msg: None))
+        self.baudrate = baudrate
+        self._closer = closer
+        self.t0 = time.monotonic()
+        ids = {"gimbal0": (1, 2), "gimbal1": (3, 4)}
+        cams = {"gimbal0": "cam0", "gimbal1": "cam1"}
+        gear = {"gimbal0": (3.0, 3.0), "gimbal1": (3.0, 3.0)}
+        if initial is not None:
+            for name, g in initial.gimbals.items():
+                ids[name] = (g.pan.servo_id, g.tilt.servo_id)
+                cams[name] = g.camera
+                gear[name] = (g.pan.gear_ratio, g.tilt.gear_ratio)
+        self.gimbal_names = sorted(ids)
+        self.cam_names = [cams[n] for n in self.gimbal_names]
+        self.gios = [GimbalIO(n, *ids[n], sources[cams[n]], gear[n]) for n in self.gimbal_names]
+        self.all_sources = [g.source for g in self.gios]
+        self.bar = tqdm(total=0, desc="calibrate", file=sys.stderr, disable=not show_progress)
+        self.cap = Capturer(bus, progress=self.bar)
+        self.timings: dict[str, float] = {}
+        self.intr: list = []
+        self.board_views: list = []
+        self.cams: list[CameraModel] = []
+        if initial is not None:
+            self.cams = [initial.cameras[c] for c in self.cam_names]
+        self.axes: list[AxesResult] = []
+        self.plans: list = []
+        self.ext: list[ExtrinsicsResult] = []
+        self.cross_views: list = []
+        self.ref: RefineResult | None = None
+        self.models: list[GimbalModel] = []  # camera-home base
+        if initial is not None:
+            self.models = [to_camera_home_base(initial.gimbals[n]) for n in self.gimbal_names]
+        self.crane: CraneResult | None = None
+        self.T_world_crane = None if initial is None else initial.T_world_crane
+        self.stereo_obs: dict = {}
+        self.vrig = None
+        self.start_ticks = [self.cap.read_ticks((g.pan_id, g.tilt_id)) for g in self.gios]
+        from vision import boards as vb
+
+        self.axis_board = vb.large_axis_pattern()
+        self.geo = PatternGeometry.from_board("large", self.axis_board)
+        self.cross_board = vb.CalibrationCross()
+        self.cross = PatternGeometry.from_board("cross", self.cross_board)
+        self.tip_board = vb.crane_tip_board()
+        self.timings["startup"] = time.monotonic() - self.t0
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def virtual(cls, settings: ProcedureSettings | None = None, *, rig_yaml=None, initial: Rig | None = None, **kw):
+        from hardware.dynamixel import DynamixelBus
+        from hardware.sim.virtual_rig import DEFAULT, VirtualRig
+
+        s = settings or ProcedureSettings()
+        vrig = VirtualRig.from_yaml(rig_yaml or DEFAULT, frame_rate_hz=s.frame_rate_hz)
+        vrig.start(cameras=False, motion=False)
+        stage = SimStage(vrig)
+        stage.show([])
+        bus = DynamixelBus(vrig.port, vrig.bus_baudrate)
+        try:
+            bus.open()
+            bus.configure_extended_position([1, 2, 3, 4], **PROFILE)
+            vrig.start_cameras()
+        except BaseException:
+            vrig.stop()
+            raise
+
+        def closer():
+            try:
+                bus.close()
+            finally:
+                vrig.stop()
+
+        self = cls(bus, vrig.cameras, stage, settings=s, initial=initial, closer=closer,
+                   baudrate=vrig.bus_baudrate, **kw)
+        self.vrig = vrig
+        return self
+
+    @classmethod
+    def real(cls, port: str, sources: dict[str, object], *, baudrate: int = 1_000_000, initial: Rig | None = None, **kw):
+        from hardware.dynamixel import DynamixelBus
+
+        bus = DynamixelBus(port, baudrate)
+        bus.open()
+        ids = [1, 2, 3, 4] if initial is None else [a.servo_id for g in initial.gimbals.values() for a in (g.pan, g.tilt)]
+        bus.configure_extended_position(ids, **PROFILE)
+        for src in sources.values():
+            src.start()
+
+        def closer():
+            try:
+                bus.close()
+            finally:
+                for src in sources.values():
+                    src.stop()
+
+        return cls(bus, sources, PromptStage(), initial=initial, closer=closer, baudrate=baudrate, **kw)
+
+    def close(self) -> None:
+        self.bar.close()
+        if self._closer is not None:
+            self._closer()
+            self._closer = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def _timed(self, name, fn):
+        t = time.monotonic()
+        out = fn()
+        self.timings[name] = self.timings.get(name, 0.0) + time.monotonic() - t
+        return out
+
+    # ------------------------------------------------------------------ steps
+    def step1(self) -> None:
+        from calibration.intrinsics import calibrate_views
+        from vision.calib_boards import Chessboard
+
+        def run():
+            board = Chessboard(11, 8, 0.05)
+            self.bar.total += 2 * self.s.intrinsics_views
+            self.intr, self.cams, self.board_views = [], [], []
+            for cam, g in zip(self.cam_names, self.gios, strict=True):
+                self.cap.activate([g.source], self.all_sources)
+                views, size = capture_intrinsics(self.cap, self.stage, cam, g.source, board, self.s.intrinsics_views,
+                                                 self.rng, self.bar)
+                r = calibrate_views(views, size, board_spec=board.spec(), where=f"{cam} chessboard views")
+                self.intr.append(r)
+                self.cams.append(r.camera)
+                self.board_views.append([BoardView(o, u, T) for o, u, T in
+                                         zip(r.object_points_m, r.corners_px, r.T_cam_board, strict=True)])
+                self.log(f"step 1 {cam}: {len(views)} views, rms {r.rms_px:.3f} px, fx {r.camera.fx:.1f}")
+        self._timed("intrinsics", run)
+
+    def _need_cameras(self):
+        if not self.cams:
+            self.cams = [CameraModel.from_fov(1626, 1236, NOMINAL_F_PX) for _ in self.cam_names]
+            self.log("no intrinsics given: starting from the data-sheet camera (12 mm, 4.4 um)")
+
+    def step2(self, use_initial: bool = False) -> None:
+        self._need_cameras()
+
+        def run():
+            self.axes, self.plans = [], []
+            self.bar.total += 2 * (4 * self.s.axis_stops + self.s.axis_grid**2 + 22)
+            for c, g in enumerate(self.gios):
+                self.cap.activate([g.source], self.all_sources)
+                self.stage.show([f"axis_pattern_{g.name}"])
+                self.cap.move(self.start_ticks[c])
+                views, plan = capture_axis_views(self.cap, g, self.geo, n_stops=self.s.axis_stops,
+                                                 max_deg=self.s.axis_max_deg, grid=self.s.axis_grid)
+                init = None
+                lim = ((-np.radians(170), np.radians(170)), (-np.radians(60), np.radians(75)))
+                zero = None
+                if self.initial is not None:
+                    gi = self.initial.gimbals[g.name]
+                    lim = (gi.pan.limits_rad, gi.tilt.limits_rad)
+                    if use_initial:
+                        init = gi
+                a = estimate_axes(self.cams[c], views, [self.geo], gimbal=g.name, servo_ids=(g.pan_id, g.tilt_id),
+                                  gear_ratio=g.gear_ratio, limits_rad=lim, initial=init, zero_ticks=zero)
+                a.model.camera = self.cam_names[c]
+                self.axes.append(a)
+                self.plans.append({"views": views, **plan})
+                self.log(f"step 2 {g.name}: {a.n_views} views, range {plan['range_deg']}, rms {a.rms_px:.3f} px, "
+                         f"backlash {np.degrees(a.backlash_rad).round(4).tolist()} deg, gear check {a.gear_check}")
+            self.models = [a.model for a in self.axes]
+        self._timed("axes", run)
+
+    def step3(self) -> None:
+        self._need_cameras()
+        if not self.models:
+            raise EstimationError("step 3 needs the gimbal models of step 2 (run 'calibrate axes' or give --rig)")
+
+        def run():
+            self.stage.show(["cross"])
+            self.ext, self.cross_views = [], []
+            self.bar.total += 2 * (len(self.s.cross_offsets_deg) + 12)
+            for c, g in enumerate(self.gios):
+                self.cap.activate([g.source], self.all_sources)
+                back = self.axes[c].backlash_rad if self.axes else None
+                cv = capture_cross_views(self.cap, g, self.models[c], self.cams[c], self.cross,
+                                         offsets_deg=self.s.cross_offsets_deg, search_start=self.start_ticks[c])
+                e = estimate_extrinsics(self.cams[c], self.models[c], cv, self.cross, name=g.name, backlash_rad=back)
+                self.ext.append(e)
+                self.cross_views.append(cv)
+                self.log(f"step 3 {g.name}: {e.n_views} views, rms {e.rms_px:.3f} px, single-view spread "
+                         f"{e.per_view_position_spread_mm:.2f} mm")
+            self.models = [e.model for e in self.ext]
+        self._timed("extrinsics", run)
+
+    def refine(self) -> None:
+        if not (self.axes and self.ext):
+            raise EstimationError("the joint refinement needs the data of steps 2 and 3 from this session")
+
+        def run():
+            data = [GimbalData(c, self.ext[c].model, self.axes[c].backlash_rad, self.plans[c]["views"], [self.geo],
+                               self.axes[c].pattern_poses, self.cross_views[c],
+                               refine_backlash=bool(np.any(self.axes[c].backlash_rad != 0)))
+                    for c in range(len(self.gios))]
+            self.ref = joint_refine(self.cams, data, self.cross, self.board_views or None,
+                                    refine_intrinsics=self.s.refine_intrinsics)
+            self.cams = list(self.ref.cameras)
+            self.models = []
+            for c, m in enumerate(self.ref.gimbals):
+                m.camera = self.cam_names[c]
+                self.models.append(m)
+            self.log(f"joint refinement: rms {self.ref.solution.rms_px:.3f} px by step {self.ref.rms_px_by_step}")
+        self._timed("refine", run)
+
+    def step4(self) -> None:
+        self._need_cameras()
+        if not self.models or np.allclose(self.models[0].T_world_gimbal, np.eye(4)):
+            raise EstimationError("step 4 needs gimbal models with base poses (steps 2 and 3, or --rig)")
+
+        def run():
+            s = self.s
+            tb = self.tip_board
+            tip_geo = PatternGeometry.from_board("tip", tb)
+            self.cap.activate(self.all_sources, self.all_sources)
+            self.stage.show(["tip_board"])
+            self.stage.crane_to("boom", np.radians(77.0))
+            self.stage.crane_to("slew", 0.0)
+            self.bar.total += s.crane_slew_stops + s.crane_lift_stops + 20
+            guess = _tracked_first_guess(self.cap, self.gios, self.models, self.cams, tip_geo, tb.tracked_id,
+                                         self.start_ticks)
+            h = s.crane_slew_stops // 2 + 1
+            slews = np.radians(np.concatenate([np.linspace(0, 60, h),
+                                               np.linspace(-60, 0, s.crane_slew_stops - h, endpoint=False)]))
+            so, sp = capture_crane_rotation(self.cap, self.gios, self.models, self.cams, self.stage, slews,
+                                            which="slew", tracked_id=tb.tracked_id, first_guess_world=guess)
+            self.stage.crane_to("slew", 0.0)
+            h = s.crane_lift_stops // 2 + 1
+            lifts = np.radians(np.concatenate([np.linspace(77, 120, h), np.linspace(77, 50, s.crane_lift_stops - h + 1)[1:]]))
+            lo, lp = capture_crane_rotation(self.cap, self.gios, self.models, self.cams, self.stage, lifts,
+                                            which="boom", tracked_id=tb.tracked_id, first_guess_world=guess)
+            self.crane = estimate_crane_frame(sp, lp)
+            self.T_world_crane = self.crane.T_world_crane
+            self.stereo_obs = {"slew": so, "lift": lo}
+            self.log(f"step 4: {len(sp)} slew + {len(lp)} lift points, circle rms "
+                     f"{self.crane.slew_circle.rms_m * 1e3:.2f} / {self.crane.lift_circle.rms_m * 1e3:.2f} mm, "
+                     f"axes angle {self.crane.axes_angle_deg:.3f} deg")
+        self._timed("crane", run)
+
+    # ------------------------------------------------------------------ outputs
+    def result(self, what: str = "steps") -> ProcedureResult:
+        gimbals = {}
+        for c, name in enumerate(self.gimbal_names):
+            if c < len(self.models):
+                gimbals[name] = canonical_base(self.models[c])
+        if not gimbals:
+            raise EstimationError("nothing calibrated yet")
+        rig = Rig(name="virtual-rig" if self.vrig is not None else "rig",
+                  provenance=f"calibrated {time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())} by stereotrack "
+                  f"calibrate {what}; gimbal base: z = pan axis, x = tilt axis at home, origin on the pan axis; "
+                  "home = middle of the step-2 sweeps",
+                  cameras={self.cam_names[c]: self.cams[c] for c in range(len(self.cam_names))}, gimbals=gimbals,
+                  bus={"port": None, "baudrate": self.baudrate, "protocol": 2.0},
+                  T_world_crane=self.T_world_crane,
+                  boards={"tip_board": self.tip_board.to_dict(), "cross": self.cross_board.to_dict(),
+                          "axis_pattern": self.axis_board.to_dict()})
+        self.timings["total"] = time.monotonic() - self.t0
+        res = ProcedureResult(rig, self.intr, self.axes, self.ext, self.ref, self.crane, dict(self.timings), self.plans,
+                              board_views=self.board_views)
+        res.summary = summarize(res)
+        res.stereo_obs = self.stereo_obs
+        return res
+
+
 def calibrate_virtual_rig(settings: ProcedureSettings | None = None, *, seed: int = 0, show_progress: bool = True,
                           rig_yaml=None, log=None) -> ProcedureResult:
-    """Run steps 1-4 and the joint refinement on the virtual rig (see module docstring)."""
-    from tqdm import tqdm
+    """Run steps 1-4 and the joint refinement on the virtual rig (see module docstring).
 
-    from calibration.intrinsics import calibrate_views
-    from hardware.dynamixel import DynamixelBus
-    from hardware.sim.virtual_rig import DEFAULT, VirtualRig
-    from vision import boards as vb
-    from vision.calib_boards import Chessboard
-
-    s = settings or ProcedureSettings()
-    log = log or (lambda msg: print(msg, file=sys.stderr) if show_progress else None)
-    rng = np.random.default_rng(seed)
-    timings = {}
-    t0 = time.monotonic()
-    vrig = VirtualRig.from_yaml(rig_yaml or DEFAULT, frame_rate_hz=s.frame_rate_hz)
-    vrig.start(cameras=False, motion=False)
-    stage = SimStage(vrig)
-    stage.show([])
-    bus = DynamixelBus(vrig.port, vrig.bus_baudrate)
-    bus.open()
-    # what the pipeline knows before calibrating: servo ids per gimbal (the contract), gear 3
-    gios = [GimbalIO("gimbal0", 1, 2, vrig.cameras["cam0"]), GimbalIO("gimbal1", 3, 4, vrig.cameras["cam1"])]
-    cam_names = ["cam0", "cam1"]
-    total = 2 * (s.intrinsics_views + 4 * s.axis_stops + s.axis_grid**2 + 24 + len(s.cross_offsets_deg) + 30) \
-        + s.crane_slew_stops + s.crane_lift_stops
-    bar = tqdm(total=total, desc="calibrate", file=sys.stderr, disable=not show_progress)
+    The simulator's truth rig is read only after every estimate, into ``result.truth_rig``.
+    """
+    sess = CalibrationSession.virtual(settings, rig_yaml=rig_yaml, show_progress=show_progress, seed=seed, log=log)
     try:
-        bus.configure_extended_position([1, 2, 3, 4], **PROFILE)
-        vrig.start_cameras()
-        cap = Capturer(bus, progress=bar)
-        start_ticks = [cap.read_ticks((g.pan_id, g.tilt_id)) for g in gios]
-        timings["startup"] = time.monotonic() - t0
-
-        # ---------------- step 1: intrinsics
-        t = time.monotonic()
-        board = Chessboard(11, 8, 0.05)
-        intr, cams, board_views = [], [], []
-        for c, (cam, g) in enumerate(zip(cam_names, gios, strict=True)):
-            views, image_size = capture_intrinsics(cap, stage, cam, g.source, board, s.intrinsics_views, rng, bar)
-            r = calibrate_views(views, image_size, board_spec=board.spec(), where=f"{cam} chessboard views")
-            intr.append(r)
-            cams.append(r.camera)
-            board_views.append([BoardView(o, u, T) for o, u, T in zip(r.object_points_m, r.corners_px,
-                                                                        r.T_cam_board, strict=True)])
-            log(f"step 1 {cam}: {len(views)} views, rms {r.rms_px:.3f} px, fx {r.camera.fx:.1f}")
-            del c
-        timings["intrinsics"] = time.monotonic() - t
-
-        # ---------------- step 2: axes
-        t = time.monotonic()
-        geo = PatternGeometry.from_board("large", vb.large_axis_pattern())
-        axes, plans = [], []
-        for c, g in enumerate(gios):
-            stage.show([f"axis_pattern_{g.name}"])
-            cap.move(start_ticks[c])
-            views, plan = capture_axis_views(cap, g, geo, n_stops=s.axis_stops, max_deg=s.axis_max_deg, grid=s.axis_grid)
-            a = estimate_axes(cams[c], views, [geo], gimbal=g.name, servo_ids=(g.pan_id, g.tilt_id),
-                              gear_ratio=g.gear_ratio,
-                              limits_rad=((-np.radians(170), np.radians(170)), (-np.radians(60), np.radians(75))))
-            a.model.camera = cam_names[c]
-            axes.append(a)
-            plans.append({"views": views, **plan})
-            log(f"step 2 {g.name}: {a.n_views} views, range {plan['range_deg']}, rms {a.rms_px:.3f} px, "
-                f"backlash {np.degrees(a.backlash_rad).round(4).tolist()} deg")
-        timings["axes"] = time.monotonic() - t
-
-        # ---------------- step 3: extrinsics
-        t = time.monotonic()
-        cross_board = vb.CalibrationCross()
-        cross = PatternGeometry.from_board("cross", cross_board)
-        stage.show(["cross"])
-        ext, cross_views = [], []
-        for c, g in enumerate(gios):
-            cv = capture_cross_views(cap, g, axes[c].model, cams[c], cross, offsets_deg=s.cross_offsets_deg,
-                                     search_start=start_ticks[c])
-            e = estimate_extrinsics(cams[c], axes[c].model, cv, cross, name=g.name, backlash_rad=axes[c].backlash_rad)
-            ext.append(e)
-            cross_views.append(cv)
-            log(f"step 3 {g.name}: {e.n_views} views, rms {e.rms_px:.3f} px")
-        timings["extrinsics"] = time.monotonic() - t
-
-        # ---------------- joint refinement (steps 1-3)
-        t = time.monotonic()
-        data = [GimbalData(c, ext[c].model, axes[c].backlash_rad, plans[c]["views"], [geo], axes[c].pattern_poses,
-                           cross_views[c], refine_backlash=bool(np.any(axes[c].backlash_rad != 0)))
-                for c in range(2)]
-        ref = joint_refine(cams, data, cross, board_views, refine_intrinsics=s.refine_intrinsics)
-        cams_ref = ref.cameras
-        models = []
-        for c in range(2):
-            m = ref.gimbals[c]
-            m.camera = cam_names[c]
-            models.append(m)
-        timings["refine"] = time.monotonic() - t
-        log(f"joint refinement: rms {ref.solution.rms_px:.3f} px by step {ref.rms_px_by_step}")
-
-        # ---------------- step 4: crane frame
-        t = time.monotonic()
-        tip_board = vb.crane_tip_board()
-        tip_geo = PatternGeometry.from_board("tip", tip_board)
-        stage.show(["tip_board"])
-        stage.crane_to("boom", np.radians(77.0))
-        stage.crane_to("slew", 0.0)
-        guess = _tracked_first_guess(cap, gios, models, cams_ref, tip_geo, tip_board.tracked_id, start_ticks)
-        slews = np.concatenate([np.radians(np.linspace(0, 60, s.crane_slew_stops // 2 + 1)),
-                                np.radians(np.linspace(-60, 0, s.crane_slew_stops - s.crane_slew_stops // 2 - 1,
-                                                       endpoint=False))])
-        so, sp = capture_crane_rotation(cap, gios, models, cams_ref, stage, slews, which="slew",
-                                        tracked_id=tip_board.tracked_id, first_guess_world=guess)
-        stage.crane_to("slew", 0.0)
-        lifts = np.radians(np.concatenate([np.linspace(77, 120, s.crane_lift_stops // 2 + 1),
-                                           np.linspace(77, 50, s.crane_lift_stops - s.crane_lift_stops // 2)[1:]]))
-        lo, lp = capture_crane_rotation(cap, gios, models, cams_ref, stage, lifts, which="boom",
-                                        tracked_id=tip_board.tracked_id, first_guess_world=guess)
-        crane = estimate_crane_frame(sp, lp)
-        timings["crane"] = time.monotonic() - t
-        log(f"step 4: {len(sp)} slew + {len(lp)} lift points, circle rms "
-            f"{crane.slew_circle.rms_m * 1e3:.2f} / {crane.lift_circle.rms_m * 1e3:.2f} mm")
+        sess.step1()
+        sess.step2()
+        sess.step3()
+        sess.refine()
+        sess.step4()
+        res = sess.result("all")
+        res.truth_rig = sess.vrig.truth_rig()
     finally:
-        bar.close()
-        try:
-            bus.close()
-        finally:
-            vrig.stop()
-
-    gimbals = {}
-    for c, g in enumerate(gios):
-        gimbals[g.name] = canonical_base(models[c])
-    rig = Rig(name="virtual-rig", provenance=f"calibrated {time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())} "
-              "by stereotrack calibrate all (steps 1-4 + joint refinement)",
-              cameras={cam_names[c]: cams_ref[c] for c in range(2)}, gimbals=gimbals,
-              bus={"port": None, "baudrate": vrig.bus_baudrate, "protocol": 2.0},
-              T_world_crane=crane.T_world_crane,
-              boards={"tip_board": tip_board.to_dict(), "cross": cross_board.to_dict(),
-                      "axis_pattern": vb.large_axis_pattern().to_dict()})
-    timings["total"] = time.monotonic() - t0
-    res = ProcedureResult(rig, intr, axes, ext, ref, crane, timings, plans, board_views=board_views)
-    res.summary = summarize(res)
-    res.truth_rig = vrig.truth_rig()  # read only now, after every estimate (scoring)
-    res.stereo_obs = {"slew": so, "lift": lo}
+        sess.close()
     return res
 
 
