@@ -12,6 +12,9 @@ velocity limit, ...) name that field in ``limit_low`` / ``limit_high``; the serv
 write outside them with a data limit error, and a write outside ``lo..hi`` with a data range
 error.
 
+Defaults follow the e-manual control tables (ROBOTIS-GIT/emanual docs/en/dxl/mx/mx-64-2.md,
+mx-28-2.md, x/xm430-w350.md, x/xm430-w210.md); the firmware versions are typical values.
+
 Units (e-manual): position 1 tick = 360/4096 deg; velocity 1 unit = 0.229 rev/min;
 profile acceleration 1 unit = 214.577 rev/min^2; current 1 unit = 3.36 mA (MX-64),
 2.69 mA (XM430); return delay 1 unit = 2 us; voltage 0.1 V; temperature 1 degC.
@@ -204,6 +207,7 @@ class ModelSpec:
     operating_modes: tuple[int, ...]
     current_unit_mA: float  # Present Current unit (MX-28: Present Load, 0.1 %)
     stall_current_units: int  # |Present Current| at stall, for the load model
+    no_load_rpm: float = 60.0  # speed at 12 V without load: the motor cannot go faster
     table_size: int = 147  # bytes up to and including Present Temperature
 
     def field(self, name: str) -> Field:
@@ -241,7 +245,7 @@ def _mx28() -> ModelSpec:
     fields = _patched(
         base,
         **{
-            "Velocity Limit": {"default": 230},
+            "Velocity Limit": {"default": 380},
             "Position P Gain": {"default": 850},
             # MX-28 reports Present Load (0.1 % of max torque) at the Present Current address
             "Present Current": {"name": "Present Load"},
@@ -250,7 +254,7 @@ def _mx28() -> ModelSpec:
             "Drive Mode": {"hi": 5},
         },
     )
-    return ModelSpec("MX-28(2.0)", "mx-28", 30, 46, fields, (1, 3, 4, 16), 0.1, 1000)
+    return ModelSpec("MX-28(2.0)", "mx-28", 30, 46, fields, (1, 3, 4, 16), 0.1, 1000, 55.0)
 
 
 def _mx64() -> ModelSpec:
@@ -259,19 +263,20 @@ def _mx64() -> ModelSpec:
         **{
             "Current Limit": {"default": 1941, "hi": 1941},
             "Goal Current": {"lo": -1941, "hi": 1941},
-            "Velocity Limit": {"default": 285},
+            "Velocity Limit": {"default": 435},
             "Position P Gain": {"default": 850},
             "Model Number": {"default": 311},
             "Firmware Version": {"default": 46},
             "Drive Mode": {"hi": 5},
         },
     )
-    return ModelSpec("MX-64(2.0)", "mx-64", 311, 46, fields, (0, 1, 3, 4, 5, 16), 3.36, 1941)
+    return ModelSpec("MX-64(2.0)", "mx-64", 311, 46, fields, (0, 1, 3, 4, 5, 16), 3.36, 1941, 63.0)
 
 
 def _xm430(variant: str) -> ModelSpec:
     number = {"W350": 1020, "W210": 1030}[variant]
-    vlim = {"W350": 200, "W210": 330}[variant]
+    vlim = {"W350": 350, "W210": 330}[variant]
+    rpm = {"W350": 46.0, "W210": 77.0}[variant]
     fields = _patched(
         _base_fields(),
         **{
@@ -281,7 +286,7 @@ def _xm430(variant: str) -> ModelSpec:
         },
     )
     return ModelSpec(f"XM430-{variant}", f"xm430-{variant.lower()}", number, 38, fields,
-                     (0, 1, 3, 4, 5, 16), 2.69, 1193)
+                     (0, 1, 3, 4, 5, 16), 2.69, 1193, rpm)
 
 
 MODELS: dict[str, ModelSpec] = {

@@ -190,7 +190,8 @@ class DynamixelBus:
     baudrate : bits/s (must match the servos' Baud Rate item)
     retries : extra attempts after a timeout or a corrupt reply, before a fault is reported
     timeout_margin_ms : added to every packet timeout (scheduling slack); default 2 ms on a
-        real adapter, 10 ms on a pty (the simulator is a Python process on a shared machine)
+        real adapter, 20 ms on a pty (the simulator is Python code sharing a loaded machine,
+        or even this process's GIL: it may answer late, and a late answer is not a fault)
     busy_poll : spin on the port while waiting for a reply, as the SDK does (lowest latency
         on an idle machine); default False: sleep in select() until bytes arrive, which
         leaves the CPU to the process that must answer
@@ -241,7 +242,7 @@ class DynamixelBus:
                     sdk_lat, 2 * sdk_lat + 2, "unknown, assuming the SDK's" if lat is None else f"{lat:g}")
             self.latency_ms = float(sdk_lat if lat is None else lat)
             is_pty = lat == 0.0
-            margin = self._margin_ms if self._margin_ms is not None else (10.0 if is_pty else 2.0)
+            margin = self._margin_ms if self._margin_ms is not None else (20.0 if is_pty else 2.0)
             ph = _PortHandler(self.port, self.latency_ms, margin)
             ph.blocking_wait = not self.busy_poll
             try:

@@ -415,15 +415,19 @@ class SimulatedBus:
 
 
 def _wait(delay_s: float) -> None:
-    """Wait without sleeping far too long: sleep most of it, then yield until due."""
+    """Wait ``delay_s``: sleep the bulk of a long wait, spin the last ~1 ms.
+
+    The spin deliberately keeps the GIL: every release (``sleep(0)``) can cost a 5 ms GIL
+    switch interval when an in-process client busy-polls the port (the SDK does), which
+    would turn a 0.5 ms return delay into tens of milliseconds.
+    """
     if delay_s <= 0:
         return
     deadline = time.perf_counter() + delay_s
-    while True:
-        left = deadline - time.perf_counter()
-        if left <= 0:
-            return
-        time.sleep(left - 0.0005 if left > 0.001 else 0)
+    if delay_s > 0.002:
+        time.sleep(delay_s - 0.001)
+    while time.perf_counter() < deadline:
+        pass
 
 
 def make_bus(ids: list[int], model: str = "mx-64", *, gear_ratio: float = 3.0, **servo_kw) -> SimulatedBus:

@@ -119,6 +119,8 @@ class SimServo:
     initial_position_ticks : motor position at start (also the initial Present Position)
     clock : monotonic clock in ns (tests may pass a fake one)
     lag_s : tracking lag of the motor behind its profile (motor = profile - lag_s * speed)
+    max_speed_rpm : physical top speed of the motor (default: the model's no-load speed at
+        12 V, e.g. 63 rev/min for the MX-64); the profile never exceeds it
     history_s, sample_dt_s : truth ring buffer length and sampling step
     """
 
@@ -136,6 +138,7 @@ class SimServo:
         sample_dt_s: float = 0.001,
         input_voltage_dV: int = 120,
         temperature_C: int = 35,
+        max_speed_rpm: float | None = None,
     ):
         if not 0 <= servo_id <= 252:
             raise ValueError(f"servo_id must be in 0..252, got {servo_id}")
@@ -144,6 +147,8 @@ class SimServo:
         if backlash_rad < 0:
             raise ValueError(f"backlash_rad must be >= 0, got {backlash_rad}")
         self.spec = ct.model_spec(model)
+        # the motor's physical top speed (no-load speed at 12 V), whatever the Velocity Limit
+        self.max_speed_rpm = float(self.spec.no_load_rpm if max_speed_rpm is None else max_speed_rpm)
         self.gear_ratio = float(gear_ratio)
         self.backlash_rad = float(backlash_rad)
         self.clock = clock
@@ -291,6 +296,7 @@ class SimServo:
         v_lim = self._get("Velocity Limit") * TICKS_S_PER_VEL_UNIT
         pv = self._get("Profile Velocity") * TICKS_S_PER_VEL_UNIT
         v_max = v_lim if pv <= 0 else min(pv, v_lim)
+        v_max = min(v_max, self.max_speed_rpm / 60.0 * TICKS_PER_REV)
         # 0 = infinite acceleration (rectangular profile); Acceleration Limit only bounds
         # what may be written to Profile Acceleration
         pa = self._get("Profile Acceleration") * TICKS_S2_PER_ACC_UNIT

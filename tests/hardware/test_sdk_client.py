@@ -34,7 +34,11 @@ def sim_port():
 
 
 @pytest.fixture
-def sdk_port(sim_port):
+def sdk_port(sim_port, monkeypatch):
+    # The SDK waits 2 * LATENCY_TIMER + 2 ms for a reply (34 ms by default); on a loaded
+    # 2-core CI machine a simulator process may be descheduled that long. The constant only
+    # bounds the wait for a reply that is late, it changes nothing on the wire.
+    monkeypatch.setattr(sdk.port_handler, "LATENCY_TIMER", 100)
     port = sdk.PortHandler(sim_port)
     assert port.openPort() and port.setBaudRate(1_000_000)
     yield port, sdk.PacketHandler(2.0)

@@ -73,13 +73,20 @@ def test_trapezoid_timing_and_cruise_speed():
     assert rd(s2, "Present Position") == math.floor(expected + 0.5)
 
 
-def test_velocity_limit_caps_profile_velocity():
+def test_velocity_limit_and_motor_speed_cap_profile_velocity():
     clk = FakeClock()
     s = SimServo(1, "mx-64", clock=clk, lag_s=0.0)
-    extended(s, 0, 0)  # 0 = fastest: Velocity Limit (285 on MX-64) applies
+    extended(s, 0, 0)  # 0 = fastest: Velocity Limit (435) or the motor's 63 rev/min
     wr(s, "Goal Position", 100_000)
     clk.advance(1.0)
-    assert rd(s, "Present Velocity") == rd(s, "Velocity Limit") == 285
+    assert rd(s, "Velocity Limit") == 435
+    assert rd(s, "Present Velocity") == round(63.0 / 0.229)
+    s = SimServo(1, "mx-64", clock=clk, lag_s=0.0, max_speed_rpm=1000)
+    wr(s, "Velocity Limit", 300)
+    extended(s, 400, 0)  # profile above the limit: the limit applies
+    wr(s, "Goal Position", 100_000)
+    clk.advance(1.0)
+    assert rd(s, "Present Velocity") == 300
 
 
 def test_extended_multiturn_and_negative_positions():
@@ -125,7 +132,7 @@ def test_access_rules_and_ranges():
     assert wr(s, "Operating Mode", 2) == p2.ERR_DATA_RANGE  # no such mode
     assert s.write(116, b"\x00\x00") == p2.ERR_ACCESS  # half of a 4-byte item
     assert s.write(14, b"\x00") == p2.ERR_ACCESS  # reserved byte
-    assert wr(s, "Goal Velocity", 286) == p2.ERR_DATA_LIMIT  # above Velocity Limit 285
+    assert wr(s, "Goal Velocity", 436) == p2.ERR_DATA_LIMIT  # above Velocity Limit 435
     assert SimServo(1, "mx-28").spec.model_number == 30
     assert wr(SimServo(1, "mx-28"), "Operating Mode", 0) == p2.ERR_DATA_RANGE  # MX-28: no current mode
     assert wr(s, "ID", 7) == 0 and s.id == 7
@@ -136,10 +143,10 @@ def test_quantisation_lag_homing_offset():
     s = SimServo(1, "mx-64", clock=clk, initial_position_ticks=100.4, lag_s=0.004)
     assert rd(s, "Present Position") == 100
     assert s.motor_position_ticks(clk()) == pytest.approx(100.4)
-    extended(s, 300, 0)
+    extended(s, 200, 0)
     wr(s, "Goal Position", 50_000)
     clk.advance(1.0)
-    v = 300 * TICKS_S_PER_VEL_UNIT
+    v = 200 * TICKS_S_PER_VEL_UNIT
     lag = rd(s, "Position Trajectory") - rd(s, "Present Position")
     assert abs(lag - 0.004 * v) <= 1.0  # a few ticks behind the profile
     # homing offset shifts what is reported, not the physical axis
@@ -386,11 +393,14 @@ def test_fault_injector(bus):
     assert time.perf_counter() - t0 >= 0.02
 
 
-def test_stuffed_replies_through_sdk(bus):
+def test_stuffed_replies_through_sdk(bus, monkeypatch):
     """A present position whose bytes contain FF FF FD goes out stuffed and the SDK reads it."""
     import dynamixel_sdk as sdk
 
     b, _ = bus
+    # the SDK client busy-polls in this process (sharing the GIL with the simulator thread);
+    # a late reply must not fail a framing test (see test_sdk_client.py)
+    monkeypatch.setattr(sdk.port_handler, "LATENCY_TIMER", 100)
     ph = sdk.PortHandler(b.port)
     assert ph.openPort()
     pk = sdk.PacketHandler(2.0)
