@@ -441,8 +441,8 @@ class Circle3D:
     normal : (3,) unit normal of the circle's plane (largest component positive).
     radius : [m].
     flatness_m : peak-to-valley of the signed distances of the (inlier) points to the
-        circle's plane, ``max - min`` (a least-squares approximation of the ASME minimum-zone
-        flatness, which it never underestimates by more than the plane's misfit).
+        circle's plane, ``max - min``: an approximation of the ASME minimum-zone flatness
+        from above (the minimum zone is the smallest peak-to-valley over all planes).
     radial_rms_m : RMS of the in-plane radial residuals ``ρ - radius``.
     rms_m : RMS of the full 3D distances of the points to the circle.
     residuals : (N,) 3D distance of every point to the circle [m] (outliers included).
