@@ -40,7 +40,8 @@ class SimCameraSettings:
     noise_sigma_dn: float = 2.5
     blur_sigma_px: float = 0.8
     background_dn: float = 60.0
-    motion_blur_samples: int = 3
+    motion_blur_samples: int = 1
+    motion_blur_min_px: float = 0.3
     queue_size: int = 2
     synchronized: bool = False  # cameras of one rig expose on common frame slots (hardware trigger)
 
@@ -61,7 +62,8 @@ class SimCameraSettings:
             noise_sigma_dn=float(d.get("noise_sigma_dn", 2.5)),
             blur_sigma_px=float(d.get("blur_sigma_px", 0.8)),
             background_dn=float(d.get("background_dn", 60.0)),
-            motion_blur_samples=int(d.get("motion_blur_samples", 3)),
+            motion_blur_samples=int(d.get("motion_blur_samples", 1)),
+            motion_blur_min_px=float(d.get("motion_blur_min_px", 0.3)),
             queue_size=int(d.get("queue_size", 2)),
             synchronized=bool(d.get("synchronized", False)),
         )
@@ -92,6 +94,15 @@ def _visible(camera: CameraModel, target, T_cam_target: np.ndarray, margin: floa
     span = hi - lo
     lo, hi = lo - margin * span, hi + margin * span
     return bool(np.all(xy.max(0) >= lo) and np.all(xy.min(0) <= hi))
+
+
+def _image_motion_px(camera: CameraModel, target, T_a: np.ndarray, T_b: np.ndarray) -> float:
+    """Largest image displacement [px] of a patch's corners between two poses (inf if not projectable)."""
+    c = _patch_corners(target)
+    ua = camera.project(c @ T_a[:3, :3].T + T_a[:3, 3])
+    ub = camera.project(c @ T_b[:3, :3].T + T_b[:3, 3])
+    d = np.linalg.norm(ua - ub, axis=1)
+    return float(np.max(d)) if np.all(np.isfinite(d)) else float("inf")
 
 
 class SimCameraSource(FrameSource):
@@ -162,10 +173,14 @@ class SimCameraSource(FrameSource):
             if not any(_visible(self.camera, tgt, T) for T in T_c_ts):
                 continue
             items.append((tgt, T_c_ts[-1]))
-            motion.append(T_c_ts[:-1])
+            # a patch that moves less than motion_blur_min_px over the exposure is drawn once
+            # (the cost of motion blur is one render per sample)
+            moving = n > 1 and _image_motion_px(self.camera, tgt, T_c_ts[0], T_c_ts[-2]) >= s.motion_blur_min_px
+            motion.append(T_c_ts[:-1] if moving else None)
+        use_motion = any(m is not None for m in motion)
         img = self.renderer.render(
             items, background_dn=s.background_dn, noise_sigma_dn=s.noise_sigma_dn, blur_sigma_px=s.blur_sigma_px,
-            motion=motion if n > 1 and items else None, rng=rng if rng is not None else self._rng,
+            motion=motion if use_motion else None, rng=rng if rng is not None else self._rng,
         )
         return img, t_mid
 

@@ -40,7 +40,12 @@ camera_defaults:
   noise_sigma_dn: 2.5              # sensor noise, digital numbers (8 bit)
   blur_sigma_px: 0.8               # optics blur
   background_dn: 60.0
-  motion_blur_samples: 3           # poses sampled over the exposure (1 = no motion blur)
+  # Motion blur: poses sampled over the exposure (1 = none: the scene at the mid-exposure pose).
+  # Each sample is one more render of the moving patches (3 samples ~ 3x the ~20 ms of a frame,
+  # too much for 2 x 30 Hz on 2 cores), so it is off by default; patches moving less than
+  # motion_blur_min_px over the exposure are drawn once anyway.
+  motion_blur_samples: 1
+  motion_blur_min_px: 0.3
   queue_size: 2                    # bounded frame queue: drop oldest
   synchronized: false              # true: both cameras expose on common slots (hardware trigger);
                                    # false: free-running, independent phases (the seed's setup)

@@ -176,3 +176,37 @@ def test_sim_camera_prerendered_replay():
     assert [f.seq for f in frames] == sorted(f.seq for f in frames)
     ts, seqs = np.array([f.t_exposure_ns for f in frames]), np.array([f.seq for f in frames])
     assert (ts[-1] - ts[0]) / (seqs[-1] - seqs[0]) == pytest.approx(5e6, rel=0.4)  # 200 Hz
+
+
+def test_sim_camera_motion_blur_only_for_moving_patches():
+    checker = _Checker()
+
+    def moving(t_ns, times):  # sideways at 2 m, f = 300 px
+        out = []
+        for t in times:
+            T = checker.T.copy()
+            T[0, 3] += (t - times[-1]) * 1e-9 * speed_m_s
+            out.append(T)
+        return [(checker.target, out)]
+
+    cam = CameraModel.from_fov(320, 240, 300.0)
+    settings = SimCameraSettings(frame_rate_hz=30.0, exposure_s=0.008, motion_blur_samples=4, noise_sigma_dn=0.0)
+    speed_m_s = 0.5 * 8  # 4 m/s: 4.8 px of smear
+    static_src = SimCameraSource("cam0", cam, lambda t: np.eye(4), checker, settings)
+    img_static, _ = static_src.render_at(0)
+    assert static_src.renderer.last_info["samples"] == 1  # not moving: drawn once
+    moving_src = SimCameraSource("cam0", cam, lambda t: np.eye(4), moving, settings)
+    img_moving, _ = moving_src.render_at(0)
+    assert moving_src.renderer.last_info["samples"] == 4
+    # the frame is the average of the renders at the exposure's sample poses (t_start + (k + 1/2) exp / 4)
+    renders = []
+    for k in range(4):
+        t_k = int((k + 0.5) * 0.008e9 / 4)
+        T_k = moving(0, [t_k, int(0.004e9)])[0][1][0]
+        one = SimCameraSource("cam0", cam, lambda t: np.eye(4), lambda t, ts, T_k=T_k: [(checker.target, [T_k] * len(ts))],
+                              settings)
+        renders.append(one.render_at(0)[0].astype(float))
+    assert np.abs(img_moving.astype(float) - np.mean(renders, axis=0)).max() <= 1.0
+    # and it is visibly smeared: vertical edges lose horizontal gradient energy
+    gx = lambda im: (np.diff(im[100:140, 110:210].astype(float), axis=1) ** 2).sum()  # noqa: E731
+    assert gx(img_moving) < 0.75 * gx(img_static)
