@@ -209,6 +209,8 @@ def test_no_board_gives_none(renderer):
 def test_wrong_size_chessboard_not_found(renderer):
     T = _pose(0, 0, 0, [-0.1, -0.07, 0.6])
     img = renderer.render(render.board_items(Chessboard(9, 6, 0.025), T), rng=np.random.default_rng(3))
+    img = cv2.resize(img, (640, 480), interpolation=cv2.INTER_AREA)  # the failing search is slow at full size
+    assert Chessboard(9, 6, 0.025).detect(img) is not None
     assert Chessboard(8, 6, 0.025).detect(img) is None
 
 
