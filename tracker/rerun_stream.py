@@ -496,7 +496,8 @@ class RerunPublisher:
                 self._send_offered_frames(final=stop)
             except Exception as exc:  # a rerun hiccup must not kill the stream
                 self.stats.errors += 1
-                print(f"stereotrack: rerun publisher: {type(exc).__name__}: {exc}", file=sys.stderr)
+                if self.stats.errors <= 3:  # say it, but do not flood the terminal
+                    print(f"stereotrack: rerun publisher: {type(exc).__name__}: {exc}", file=sys.stderr)
             self.stats.worker_s += time.perf_counter() - t0
 
     def _send_results(self, items) -> None:
@@ -632,8 +633,10 @@ class RerunPublisher:
             rec.set_time(FRAME_TIMELINE, sequence=f)
             rec.set_time(CAPTURE_TIMELINE, duration=np.timedelta64(t, "ns"))
             for cam, fr in frames.items():
-                img = getattr(fr, "image", fr)
-                ok, buf = cv2.imencode(".jpg", np.asarray(img), [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
+                img = np.asarray(getattr(fr, "image", fr))
+                if img.size == 0 or img.ndim not in (2, 3):
+                    continue  # e.g. a test source without pixels
+                ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
                 if not ok:
                     continue
                 rec.log(f"world/{cam}/image", rr.EncodedImage(contents=buf.tobytes(), media_type="image/jpeg"))

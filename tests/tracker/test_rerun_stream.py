@@ -346,3 +346,47 @@ def test_image_tap_matches_frames_to_results_by_time(tmp_path):
     img_es = read_recording(path, contents="/world/cam0/image")["world/cam0/image"]
     np.testing.assert_array_equal(img_es.frame, np.arange(0, n, 5))
     np.testing.assert_array_equal(img_es.capture_time_ns, T0_NS + np.arange(0, n, 5) * period)
+
+
+# ---------------------------------------------------------------------- with the real loop
+def test_loop_results_round_trip_through_a_recording(tmp_path):
+    """The tracker (on the fast fakes of loop_fakes) publishes to a RerunPublisher sink, frames
+    through ImageTap; what the loop kept equals what the recording gives back."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    try:
+        from loop_fakes import FakeDetector, build
+
+        from tracker.loop import Tracker, TrackerConfig
+    except ImportError as exc:
+        pytest.skip(f"the tracking loop is not available: {exc}")
+    from tracker.rerun_stream import ImageTap
+
+    rig, board, _scene, _servos, bus, cams = build(seed=0)
+    path = tmp_path / "loop.rrd"
+    pub = RerunPublisher(record_path=path, image_every_n=5)
+    pub.start(rig)
+    cams = {c: ImageTap(s, pub) for c, s in cams.items()}
+    tr = Tracker(rig, cams, bus, board=board, detector_factory=FakeDetector, config=TrackerConfig(), sinks=[pub])
+    st = tr.run(2.0)
+    pub.close()
+    results = list(tr.results)
+    assert st.frames == len(results) > 10
+    assert pub.stats.dropped == 0 and pub.stats.errors == 0
+    rec = read_recording(path)
+    cam0 = rec["world/cam0"]
+    posed = [r for r in results if "cam0" in r.T_world_cam]  # no pose while the encoders are stale
+    assert len(posed) > 10
+    np.testing.assert_array_equal(cam0.frame, [r.frame_index for r in posed])
+    np.testing.assert_array_equal(cam0.capture_time_ns, [r.t_ns for r in posed])
+    np.testing.assert_allclose(transforms(cam0), [r.T_world_cam["cam0"] for r in posed], atol=1e-5)
+    _, frame, tip = tip_track(path)
+    seen = [r for r in results if r.tip_world_m is not None]
+    np.testing.assert_array_equal(frame, [r.frame_index for r in seen])
+    if seen:
+        np.testing.assert_array_equal(tip, np.array([r.tip_world_m for r in seen], dtype=np.float32))
+    _, f_tot, total = scalar_series(path, "timeseries/latency/total")
+    assert len(total) == len(results)  # the loop's last stages made it into every row
+    assert "world/gimbal1" in rec and "world/crane" in rec
