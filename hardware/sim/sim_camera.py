@@ -88,9 +88,9 @@ def _visible(camera: CameraModel, target, T_cam_target: np.ndarray, margin: floa
         return True  # straddles the camera plane: let the renderer decide per pixel
     xy = p[:, :2] / p[:, 2:3]
     w, h = camera.image_size
-    Kinv = np.linalg.inv(camera.K)
-    lo = Kinv[:2, :2] @ np.array([-0.5, -0.5]) + Kinv[:2, 2]
-    hi = Kinv[:2, :2] @ np.array([w - 0.5, h - 0.5]) + Kinv[:2, 2]
+    fx, fy, cx, cy = camera.K[0, 0], camera.K[1, 1], camera.K[0, 2], camera.K[1, 2]
+    lo = np.array([(-0.5 - cx) / fx, (-0.5 - cy) / fy])
+    hi = np.array([(w - 0.5 - cx) / fx, (h - 0.5 - cy) / fy])
     span = hi - lo
     lo, hi = lo - margin * span, hi + margin * span
     return bool(np.all(xy.max(0) >= lo) and np.all(xy.min(0) <= hi))

@@ -32,6 +32,18 @@ def register(sub, group) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_snapshot)
 
+    r = sim.add_parser("run", help="run the virtual rig with its scripted crane motion and report the cameras' rates",
+                       description="Run the virtual rig (scripted crane motion of the YAML) for a while with both "
+                       "gimbals FOLLOWING THE TIP OPEN-LOOP FROM SIMULATOR TRUTH (a simulator check, not the tracker), "
+                       "read every frame, detect the tip board, and report frame rates, drops, skipped slots, render "
+                       "times and detection rate; saves the run's truth.")
+    r.add_argument("--duration", type=float, default=10.0, help="seconds (default 10)")
+    r.add_argument("--out", default=None, help="directory for the truth (default: none saved)")
+    r.add_argument("--follow-hz", type=float, default=20.0, help="rate of the open-loop gimbal goals (default 20)")
+    r.add_argument("--rig-yaml", default=None, help="virtual rig description (default: the shipped one)")
+    r.add_argument("--json", action="store_true")
+    r.set_defaults(func=_run)
+
     q = sim.add_parser("export-rig", help="write the rig file of simulator truth (provenance simulator-truth)",
                        description="Write the virtual rig's TRUE parameters as a rig file (provenance "
                        "'simulator-truth'): for scoring and bootstrapping the tracker before calibration exists.")
@@ -182,4 +194,80 @@ def _snapshot(args) -> int:
             print(f"{name}: {len(c['ids'])} markers {c['ids']} (median side {c['marker_side_px_median'] or 0:.0f} px, "
                   f"{c['distance_to_tip_m']:.2f} m from the tip) -> {c['annotated']}")
         print(f"truth: {npz}")
+    return 0
+
+
+def _run(args) -> int:
+    import threading
+
+    from hardware.dynamixel import DynamixelBus
+    from hardware.gimbal import GimbalPair, aim_angles
+    from stereotrack.cli import print_json
+    from vision.markers import MarkerDetector
+
+    if not args.duration > 0:
+        raise InputError(f"--duration must be positive, got {args.duration}")
+    vr = _load_rig(args.rig_yaml)
+    rig = vr.truth_rig()
+    vr.start(cameras=False)
+    stop = threading.Event()
+    counts = {c: {"frames": 0, "detected": 0} for c in vr.cameras}
+    try:
+        with DynamixelBus(vr.port, vr.bus_baudrate) as bus:
+            point_gimbals_from_truth(vr, bus, vr.truth_tip_world_m())
+            pair = GimbalPair(bus, rig.gimbals)
+
+            def follow():
+                lead_s = 0.1  # aim where the tip will be: the servos trail their goals
+                while not stop.wait(1.0 / args.follow_hz):
+                    tip = vr.truth_tip_world_m(time.monotonic_ns() + int(lead_s * 1e9))
+                    pair.command({g: aim_angles(m, tip) for g, m in rig.gimbals.items()})
+
+            th = threading.Thread(target=follow, daemon=True)
+            th.start()
+            vr.start_cameras()
+            board = vr.boards["tip_board"]
+            dets = {c: MarkerDetector(board.dictionary) for c in vr.cameras}
+
+            def reader(name, src):
+                while not stop.is_set():
+                    f = src.read(timeout_s=0.2)
+                    if f is None:
+                        continue
+                    counts[name]["frames"] += 1
+                    if board.tracked_id in set(int(i) for i in dets[name].detect(f.image).ids):
+                        counts[name]["detected"] += 1
+
+            readers = [threading.Thread(target=reader, args=(n, s), daemon=True) for n, s in vr.cameras.items()]
+            for t in readers:
+                t.start()
+            t0 = time.monotonic()
+            time.sleep(args.duration)
+            elapsed = time.monotonic() - t0
+            stop.set()
+            for t in readers + [th]:
+                t.join(2.0)
+    finally:
+        stop.set()
+        vr.stop()
+    result = {"duration_s": elapsed, "cameras": {}}
+    for name, src in vr.cameras.items():
+        st = src.stats
+        ms = np.array(src.render_ms) if src.render_ms else np.array([np.nan])
+        result["cameras"][name] = {
+            "frames_read": counts[name]["frames"], "rate_hz": counts[name]["frames"] / elapsed,
+            "tracked_marker_detected_pct": 100.0 * counts[name]["detected"] / max(1, counts[name]["frames"]),
+            "dropped": st.dropped, "skipped_slots": st.skipped,
+            "render_ms": {"p50": float(np.nanmedian(ms)), "p99": float(np.nanpercentile(ms, 99))},
+        }
+    if args.out:
+        npz, js = vr.save_truth(Path(args.out) / "truth")
+        result["truth"] = [str(npz), str(js)]
+    if args.json:
+        print_json(result)
+    else:
+        for name, c in result["cameras"].items():
+            print(f"{name}: {c['rate_hz']:.1f} Hz read, tracked marker in {c['tracked_marker_detected_pct']:.0f} % of frames, "
+                  f"{c['dropped']} dropped, {c['skipped_slots']} slots skipped, render p50 {c['render_ms']['p50']:.1f} ms "
+                  f"p99 {c['render_ms']['p99']:.1f} ms")
     return 0

@@ -171,3 +171,26 @@ def test_camera_trigger_modes(config, synchronized):
     for cam in ("cam0", "cam1"):
         st = vr.cameras[cam].stats
         assert st.stopped and st.reason == "stop() called" and st.produced >= 6
+
+
+def test_sim_snapshot_command(tmp_path, capsys):
+    pytest.importorskip("hardware.dynamixel")
+    import cv2
+
+    out = tmp_path / "snap"
+    assert cli_main(["sim", "snapshot", "--out", str(out), "--boom-deg", "90", "--slew-deg", "-20", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    for cam in ("cam0", "cam1"):
+        c = res["cameras"][cam]
+        img = cv2.imread(c["image"], cv2.IMREAD_UNCHANGED)
+        assert img.shape == (1236, 1626) and img.dtype == np.uint8
+        assert cv2.imread(c["annotated"]).shape == (1236, 1626, 3)
+        assert sorted(c["ids"]) == [0, 1, 2, 3, 4]
+        assert 40 < c["marker_side_px_median"] < 80 and 4.0 < c["distance_to_tip_m"] < 6.5
+        # pointed at the tip: it projects near the principal point of the true camera
+        K = VirtualRig.from_yaml().true_cameras[cam].K
+        assert np.hypot(c["tip_uv_px"][0] - K[0, 2], c["tip_uv_px"][1] - K[1, 2]) < 5.0
+    arrays, meta = load_truth(out / "truth")
+    assert len(arrays["seq"]) >= 2 and meta["rig"]["provenance"] == "simulator-truth"
+    assert cli_main(["sim", "snapshot", "--out", str(out), "--boom-deg", "20"]) == 2  # outside 45..125: one-line error
+    assert "boom-deg" in capsys.readouterr().err
