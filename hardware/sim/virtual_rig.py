@@ -163,6 +163,7 @@ class VirtualRig:
         gear = float(sd.get("gear_ratio", 3.0))
         backlash_rad = float(np.deg2rad(sd.get("backlash_deg", 0.03)))
         init_max_rad = float(np.deg2rad(sd.get("initial_angle_max_deg", 3.0)))
+        history_s = float(sd.get("truth_history_s", 30.0))
         self.servo_profile = {"profile_velocity": int(sd.get("profile_velocity", 300)),
                               "profile_acceleration": int(sd.get("profile_acceleration", 80))}
         self.servos: dict[int, SimServo] = {}
@@ -197,7 +198,7 @@ class VirtualRig:
                     raise InputError(f"{w}.{ax}.servo_id: {sid} is used twice")
                 servos[ax] = SimServo(sid, str(a.get("model", "mx-64")), gear_ratio=gear,
                                       backlash_rad=float(np.deg2rad(a["backlash_deg"])) if "backlash_deg" in a else backlash_rad,
-                                      initial_position_ticks=init_ticks)
+                                      initial_position_ticks=init_ticks, history_s=history_s)
                 self.servos[sid] = servos[ax]
             home = g.get("camera_home") or {}
             M = pose_from_spec(home, f"{w}.camera_home")

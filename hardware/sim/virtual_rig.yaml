@@ -61,6 +61,7 @@ servo_defaults:
   # home; the zero (Present Position at gimbal home) follows, i.e. ~-100..4200 ticks, drawn from
   # `seed`. An axis may pin it with `zero_ticks:`.
   initial_angle_max_deg: 3.0
+  truth_history_s: 30.0            # how far back the true axis angles can be asked (scoring)
 
 gimbals:
   # Gimbal base frame: origin at the foot of the pan axis, z up, y forward (home viewing
