@@ -42,6 +42,7 @@ class EncoderHistory:
         capacity: int = 2048,
         max_extrapolation_ns: int = 30_000_000,
         max_gap_ns: int = 100_000_000,
+        smoothing_window_ns: int = 0,
     ):
         if capacity < 2:
             raise ValueError(f"capacity must be >= 2, got {capacity}")
@@ -49,6 +50,7 @@ class EncoderHistory:
         self.capacity = int(capacity)
         self.max_extrapolation_ns = int(max_extrapolation_ns)
         self.max_gap_ns = int(max_gap_ns)
+        self.smoothing_window_ns = int(smoothing_window_ns)
         self._t = np.zeros(2 * capacity, dtype=np.int64)
         self._a = np.zeros((2 * capacity, len(self.gimbals), 2), dtype=float)
         self._head = 0  # next write index in [0, capacity)
@@ -90,7 +92,7 @@ class EncoderHistory:
             return int(t[0]), int(t[-1])
 
     def angles_at(self, t_ns: int) -> dict[str, tuple[float, float]] | None:
-        """Joint angles of every gimbal at time ``t_ns`` [ns] (linear interpolation).
+        """Joint angles of every gimbal at time ``t_ns`` [ns] (interpolated or locally fitted).
 
         Returns None when ``t_ns`` is older than the history, or newer than the newest sample by
         more than ``max_extrapolation_ns``, or falls in a gap longer than ``max_gap_ns``, or the
@@ -112,9 +114,36 @@ class EncoderHistory:
             t0, t1 = int(t[k - 1]), int(t[k])
             if t1 - t0 > self.max_gap_ns:
                 return None
-            s = (t_ns - t0) / (t1 - t0)
-            ang = a[k - 1] + s * (a[k] - a[k - 1])
+            ang = None
+            if self.smoothing_window_ns > 0:
+                ang = self._smoothed(t, a, k, t_ns)
+            if ang is None:
+                s = (t_ns - t0) / (t1 - t0)
+                ang = a[k - 1] + s * (a[k] - a[k - 1])
         return {g: (float(ang[j, 0]), float(ang[j, 1])) for j, g in enumerate(self.gimbals)}
+
+    def _smoothed(self, t: np.ndarray, a: np.ndarray, k: int, t_ns: int) -> np.ndarray | None:
+        """Local quadratic least-squares fit of the samples within ``smoothing_window_ns`` of
+        ``t_ns`` (both sides needed), evaluated at ``t_ns``; None if too few samples.
+
+        The encoders are quantised (4096 ticks per motor turn: 0.5 mrad at the gimbal axis
+        behind a 1:3 gear); while the axis moves the quantisation error changes from sample to
+        sample, so a fit over a few samples recovers the angle to a fraction of a tick. A
+        quadratic follows the servo's accelerations over the short window without bias.
+        """
+        w = self.smoothing_window_ns
+        lo = int(np.searchsorted(t, t_ns - w, side="left"))
+        hi = int(np.searchsorted(t, t_ns + w, side="right"))
+        if k - lo < 2 or hi - k < 2 or hi - lo < 5:
+            return None
+        tt = t[lo:hi]
+        if np.any(np.diff(tt) > self.max_gap_ns):
+            return None
+        x = (tt - t_ns) * 1e-9 / (w * 1e-9)  # scaled to [-1, 1]: a well-conditioned fit
+        V = np.stack([np.ones_like(x), x, x * x], 1)
+        y = a[lo:hi].reshape(hi - lo, -1)
+        coef, *_ = np.linalg.lstsq(V, y, rcond=None)
+        return coef[0].reshape(a.shape[1:])
 
     def rate_hz(self, window_s: float = 1.0) -> float:
         """Sample rate over the newest ``window_s`` seconds of history [Hz] (0 if unknown)."""

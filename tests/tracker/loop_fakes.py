@@ -6,9 +6,11 @@ interpolation, estimation, filtering and control without the cost of real images
 
 from __future__ import annotations
 
+import bisect
 import math
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -94,7 +96,9 @@ class FakeServos:
         self.tau, self.vmax, self.amax = tau_s, vmax, amax
         self.t_ns = time.monotonic_ns()
         self.lock = threading.Lock()
-        self.hist: list[tuple[int, dict]] = []
+        # past states, so a query for a time already integrated past is answered exactly
+        self.hist_t: deque = deque([self.t_ns], maxlen=4000)
+        self.hist_theta: deque = deque([dict(self.theta)], maxlen=4000)
 
     def advance(self, t_ns: int) -> None:
         with self.lock:
@@ -106,11 +110,20 @@ class FakeServos:
                     self.omega[i] += dv
                     self.theta[i] += self.omega[i] * h
                 self.t_ns += int(h * 1e9)
+                self.hist_t.append(self.t_ns)
+                self.hist_theta.append(dict(self.theta))
 
     def angle(self, sid: int, t_ns: int) -> float:
         self.advance(t_ns)
         with self.lock:
-            return self.theta[sid]
+            if t_ns >= self.t_ns:
+                return self.theta[sid]
+            k = bisect.bisect_right(self.hist_t, t_ns)
+            if k == 0:
+                return self.hist_theta[0][sid]
+            t0, t1 = self.hist_t[k - 1], self.hist_t[k]
+            a0, a1 = self.hist_theta[k - 1][sid], self.hist_theta[k][sid]
+            return a0 + (a1 - a0) * (t_ns - t0) / (t1 - t0)
 
 
 @dataclass(frozen=True)
@@ -226,14 +239,18 @@ class FakeCamera:
             self._thread.join(timeout_s)
 
     def _run(self):
-        period = 1.0 / self.rate_hz
-        t_next = time.monotonic() + period
+        # hardware-triggered: exposures on a grid common to both cameras (t0 from the scene),
+        # "rendered" once the exposure is over; slots are skipped when the machine is behind
+        period_ns = int(1e9 / self.rate_hz)
+        k = (time.monotonic_ns() - self.scene.t0_ns) // period_ns + 1
         seq = 0
         cam = self.rig.cameras[self.name]
         board = self.scene.board
         while not self._stop.is_set():
-            time.sleep(max(0.0, t_next - time.monotonic()))
-            t_exp = time.monotonic_ns()
+            t_exp = self.scene.t0_ns + k * period_ns
+            wait_s = (t_exp + 2_000_000 - time.monotonic_ns()) * 1e-9
+            if wait_s > 0:
+                time.sleep(wait_s)
             T_cam_world = invert_T(self.true_T_world_cam(t_exp))
             rows = []
             if self.scene.visible(t_exp):
@@ -258,7 +275,10 @@ class FakeCamera:
                         self._q.pop(0)
                         self.dropped += 1
                     self._cv.notify()
-            t_next += period
+            k += 1
+            behind = (time.monotonic_ns() - (self.scene.t0_ns + k * period_ns)) // period_ns
+            if behind > 0:
+                k += behind
 
     def read(self, timeout_s=1.0):
         with self._cv:

@@ -57,6 +57,41 @@ def test_interpolation_error_of_a_sine_is_second_order():
     assert err > bound * 0.3  # the bound is attained roughly: the test measures something
 
 
+def test_smoothing_beats_quantisation_while_moving():
+    # 250 Hz reads of an axis slewing at 0.1 rad/s and accelerating, quantised to 0.51 mrad
+    # (4096 ticks per motor turn behind a 1:3 gear): the local fit is well below a tick.
+    q = 2 * np.pi / (4096 * 3)
+    rng = np.random.default_rng(5)
+    times = (np.arange(500) * 4e6 + rng.normal(0, 2e5, 500)).astype(np.int64) + 10**9
+
+    def f(t):
+        s = (t - 10**9) * 1e-9
+        return 0.1 * s + 0.3 * s * s, 0.02 * np.sin(3 * s)
+
+    def fq(t):
+        p, t2 = f(t)
+        return q * np.round(p / q), q * np.round(t2 / q)
+
+    plain = EncoderHistory(["g0", "g1"], capacity=1024)
+    smooth = EncoderHistory(["g0", "g1"], capacity=1024, smoothing_window_ns=32_000_000)
+    _fill(plain, times, fq)
+    _fill(smooth, times, fq)
+    ts = rng.uniform(times[10], times[-10], 400).astype(np.int64)
+    e_plain = np.array([plain.angles_at(int(t))["g0"][0] - f(t)[0] for t in ts])
+    e_smooth = np.array([smooth.angles_at(int(t))["g0"][0] - f(t)[0] for t in ts])
+    rms_plain = np.sqrt(np.mean(e_plain**2))
+    rms_smooth = np.sqrt(np.mean(e_smooth**2))
+    assert rms_plain > 0.2 * q  # quantisation dominates the plain interpolation
+    assert rms_smooth < 0.7 * rms_plain
+    # exact for a quadratic without quantisation (the fit model)
+    exact = EncoderHistory(["g0", "g1"], capacity=1024, smoothing_window_ns=16_000_000)
+    _fill(exact, times, f)
+    for t in ts[:50]:
+        assert exact.angles_at(int(t))["g0"][0] == pytest.approx(f(t)[0], abs=1e-12)
+    # near the newest sample (one side only) it falls back to interpolation
+    assert smooth.angles_at(int(times[-1]) - 1) is not None
+
+
 def test_out_of_range_and_extrapolation():
     h = EncoderHistory(["g0", "g1"], capacity=8, max_extrapolation_ns=10_000_000)
     assert h.angles_at(0) is None
