@@ -214,6 +214,76 @@ class BoomMotion(Motion):
         }
 
 
+def _ease(u: float) -> float:
+    """0 -> 1 with zero speed at both ends (half cosine)."""
+    u = min(1.0, max(0.0, u))
+    return 0.5 - 0.5 * np.cos(np.pi * u)
+
+
+@dataclass
+class ProtocolMotion(Motion):
+    """The seed's experiment (seed 002, Tables 2-3): at each boom angle one slewing sweep over
+    ``±amplitude`` at constant speed (alternating direction), then the boom is lifted to the next
+    angle (``lift_s``, at rest in slew); after the last sweep the crane stays still.
+
+    ``segment(t_ns)`` names the measurement a time belongs to: ``(index, "sweep" | "lift" | "done")``.
+    """
+
+    boom_angles_rad: tuple[float, ...] = tuple(float(v) for v in np.deg2rad(TABLE2_BOOM_DEG))
+    amplitude_rad: float = float(np.deg2rad(60.0))
+    sweep_s: float = 20.0
+    lift_s: float = 3.0
+    ramp_s: float = 0.5  # speed ramps at the ends of a sweep
+    t0_ns: int = 0
+
+    @property
+    def duration_s(self) -> float:
+        return len(self.boom_angles_rad) * self.sweep_s + (len(self.boom_angles_rad) - 1) * self.lift_s
+
+    def segment(self, t_ns: int) -> tuple[int, str]:
+        t = (t_ns - self.t0_ns) * 1e-9
+        period = self.sweep_s + self.lift_s
+        n = len(self.boom_angles_rad)
+        if t >= self.duration_s:
+            return n - 1, "done"
+        i = int(max(t, 0.0) // period)
+        return i, ("sweep" if max(t, 0.0) - i * period < self.sweep_s else "lift")
+
+    def _sweep(self, u_s: float) -> float:
+        """Slew progress 0..1 over one sweep: constant speed, eased over ``ramp_s`` at both ends."""
+        D, r = self.sweep_s, min(self.ramp_s, 0.5 * self.sweep_s)
+        v = 1.0 / (D - r)  # peak speed so that the trapezoid covers 1 in D
+        u = min(max(u_s, 0.0), D)
+        if u < r:
+            return 0.5 * v * u * u / r
+        if u > D - r:
+            w = D - u
+            return 1.0 - 0.5 * v * w * w / r
+        return 0.5 * v * r + v * (u - r)
+
+    def state(self, t_ns: int) -> CraneState:
+        t = max(0.0, (t_ns - self.t0_ns) * 1e-9)
+        i, kind = self.segment(t_ns)
+        period = self.sweep_s + self.lift_s
+        A = self.amplitude_rad
+        start, end = (-A, A) if i % 2 == 0 else (A, -A)
+        if kind == "done":
+            return CraneState(end, self.boom_angles_rad[-1])
+        if kind == "sweep":
+            f = self._sweep(t - i * period)
+            return CraneState(start + (end - start) * f, self.boom_angles_rad[i])
+        f = _ease((t - i * period - self.sweep_s) / self.lift_s)
+        b0, b1 = self.boom_angles_rad[i], self.boom_angles_rad[i + 1]
+        return CraneState(end, b0 + (b1 - b0) * f)
+
+    def describe(self) -> dict:
+        return {
+            "kind": "protocol", "boom_deg": [float(v) for v in np.rad2deg(self.boom_angles_rad)],
+            "amplitude_deg": float(np.rad2deg(self.amplitude_rad)), "sweep_s": self.sweep_s, "lift_s": self.lift_s,
+            "t0_ns": self.t0_ns,
+        }
+
+
 @dataclass
 class FunctionMotion(Motion):
     """Any scripted motion: ``fn(t_s since t0) -> (slew_rad, boom_rad)``."""
@@ -245,9 +315,16 @@ def motion_from_dict(d: dict, *, t0_ns: int = 0) -> Motion:
             sweep_s=float(d.get("sweep_s", 20.0)),
             t0_ns=t0_ns,
         )
+    if kind == "protocol":
+        booms = d.get("boom_deg", list(TABLE2_BOOM_DEG))
+        return ProtocolMotion(
+            boom_angles_rad=tuple(float(v) for v in np.deg2rad(np.atleast_1d(booms))),
+            amplitude_rad=float(np.deg2rad(d.get("slew_amplitude_deg", 60.0))),
+            sweep_s=float(d.get("sweep_s", 20.0)), lift_s=float(d.get("lift_s", 3.0)), t0_ns=t0_ns,
+        )
     if kind in ("still", "manual"):
         return StillMotion(float(np.deg2rad(d.get("slew_deg", 0.0))), float(np.deg2rad(d.get("boom_deg", 77.0))), t0_ns=t0_ns)
-    raise ValueError(f"crane.motion.kind must be slew, boom, still or manual, got {kind!r}")
+    raise ValueError(f"crane.motion.kind must be slew, boom, protocol, still or manual, got {kind!r}")
 
 
 class Crane:

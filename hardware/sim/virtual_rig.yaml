@@ -132,7 +132,7 @@ crane:
   board_mount: hanging
   initial: {slew_deg: 0.0, boom_deg: 77.0}
   motion:                          # the scripted default (seed: ~20 s per +-60 deg sweep)
-    kind: slew                     # slew | boom | still | manual
+    kind: slew                     # slew | boom | protocol (seed Tables 2-3: 16 boom angles) | still | manual
     boom_deg: 77.0
     slew_amplitude_deg: 60.0
     sweep_s: 20.0

@@ -14,10 +14,12 @@ from hardware.sim.scene import (
     Crane,
     CraneGeometry,
     CraneState,
+    ProtocolMotion,
     Scene,
     SlewMotion,
     length_bar_geometry,
     length_bar_pose,
+    motion_from_dict,
     pattern_in_front_of,
     pose_from_spec,
 )
@@ -191,3 +193,26 @@ def test_scene_presence_and_occlusion():
     assert [T[2, 3] for T in over[-1][1]] == pytest.approx([1.0, 3.0])
     with pytest.raises(KeyError, match="no scene object 'c'"):
         scene.set_present("c", True)
+
+
+def test_protocol_motion_reproduces_the_seed_experiment():
+    m = motion_from_dict({"kind": "protocol", "sweep_s": 20.0, "lift_s": 3.0}, t0_ns=0)
+    assert isinstance(m, ProtocolMotion) and len(m.boom_angles_rad) == 16
+    ns = lambda t_s: int(t_s * 1e9)  # noqa: E731
+    for i, boom in enumerate(np.deg2rad(TABLE2_BOOM_DEG)):
+        t_start = i * 23.0
+        a, b = m.state(ns(t_start)), m.state(ns(t_start + 20.0))
+        assert a.boom_rad == pytest.approx(boom) and b.boom_rad == pytest.approx(boom)
+        sgn = 1 if i % 2 == 0 else -1
+        assert np.rad2deg(a.slew_rad) == pytest.approx(-60 * sgn) and np.rad2deg(b.slew_rad) == pytest.approx(60 * sgn)
+        assert m.segment(ns(t_start + 10.0)) == (i, "sweep")
+        # constant slewing speed in the middle of the sweep: 120 deg / (20 - 0.5) s
+        v = (m.state(ns(t_start + 11.0)).slew_rad - m.state(ns(t_start + 9.0)).slew_rad) / 2.0
+        assert np.rad2deg(abs(v)) == pytest.approx(120 / 19.5, rel=1e-9)
+        if i < 15:
+            assert m.segment(ns(t_start + 21.5)) == (i, "lift")
+    assert m.segment(ns(m.duration_s + 1)) == (15, "done")
+    # continuous everywhere (no jumps at the segment boundaries)
+    t = np.arange(0, m.duration_s + 2, 0.01)
+    st_ = np.array([[m.state(ns(x)).slew_rad, m.state(ns(x)).boom_rad] for x in t])
+    assert np.abs(np.diff(st_, axis=0)).max() < np.deg2rad(0.2)
