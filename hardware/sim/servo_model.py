@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import bisect
 import math
+import struct
 import threading
 import time
 from collections.abc import Callable
@@ -158,6 +159,16 @@ class SimServo:
         self._lock = threading.RLock()
         self._table = bytearray(TABLE_BYTES)
         self._fields = {f.name: f for f in self.spec.fields}
+        self._fmt = {
+            f.name: (f.address, "<" + {1: "b", 2: "h", 4: "i"}[f.size] if f.signed
+                     else "<" + {1: "B", 2: "H", 4: "I"}[f.size])
+            for f in self.spec.fields
+        }
+        self._byte_field: list = [None] * TABLE_BYTES
+        for f in self.spec.fields:
+            for a in range(f.address, f.address + f.size):
+                self._byte_field[a] = f
+        self._prof_cache: tuple[int, int, tuple[float, float, float]] | None = None
         self._writable_ranges = sorted((f.address, f.size) for f in self.spec.fields)
         self._input_voltage = int(input_voltage_dV)
         self._temperature = int(temperature_C)
@@ -194,12 +205,20 @@ class SimServo:
         self._set_raw("Firmware Version", self.spec.firmware_version)
 
     def _get(self, name: str) -> int:
-        f = self._fields[name]
-        return p2.decode_value(self._table[f.address : f.address + f.size], f.signed)
+        addr, fmt = self._fmt[name]
+        return struct.unpack_from(fmt, self._table, addr)[0]
 
     def _set_raw(self, name: str, value: int) -> None:
         f = self._fields[name]
         self._table[f.address : f.address + f.size] = p2.encode_value(int(value), f.size)
+
+    def _overlapping(self, address: int, length: int) -> list:
+        """Control-table items touching bytes address..address+length-1 (precomputed map)."""
+        out = []
+        for f in self._byte_field[address : address + length]:
+            if f is not None and (not out or out[-1] is not f):
+                out.append(f)
+        return out
 
     @property
     def id(self) -> int:
@@ -230,6 +249,14 @@ class SimServo:
         """Profile (position ticks, velocity ticks/s, acceleration ticks/s^2) at ``t_ns``."""
         if t_ns >= self._plan_end_ns or not self._segs:
             return self._final_p, 0.0, 0.0
+        c = self._prof_cache
+        if c is not None and c[0] == t_ns and c[1] == self._plan_t0_ns:
+            return c[2]
+        out = self._profile_eval(t_ns)
+        self._prof_cache = (t_ns, self._plan_t0_ns, out)
+        return out
+
+    def _profile_eval(self, t_ns: int) -> tuple[float, float, float]:
         ts = (t_ns - self._plan_t0_ns) * 1e-9
         seg = self._segs[0]
         for s in self._segs:
@@ -331,39 +358,40 @@ class SimServo:
         raw = self._motor(now)[0] + self._turn_offset
         self._turn_offset -= TICKS_PER_REV * math.floor(raw / TICKS_PER_REV)
 
+    _DYN_FMT = struct.Struct("<HBBhhiiiiHB")  # items 120..146, Realtime Tick .. Temperature
+
     def _refresh_dynamic(self, now: int) -> None:
-        """Write the present values of the motor model into the table bytes."""
+        """Write the present values of the motor model into the table bytes (120..146)."""
         p, v, a = self._motor(now)
-        pos = self._reported_position(now)
+        homing = self._get("Homing Offset")
+        pos = int(math.floor(p + self._turn_offset + homing + 0.5))
         vel_units = int(round(v / TICKS_S_PER_VEL_UNIT))
-        self._set_raw("Present Position", pos)
-        self._set_raw("Present Velocity", vel_units)
         prof_p, prof_v, _ = self._profile(now)
-        offs = self._turn_offset + self._get("Homing Offset")
-        self._set_raw("Position Trajectory", int(round(prof_p + offs)))
-        self._set_raw("Velocity Trajectory", int(round(prof_v / TICKS_S_PER_VEL_UNIT)))
+        vel_limit = self._get("Velocity Limit")
+        threshold = self._get("Moving Threshold")
         # rough load model: friction + viscous + inertia, in the model's current units
         stall = self.spec.stall_current_units
         if self.torque_enabled and (v != 0.0 or a != 0.0):
-            v_ref = max(1.0, self._get("Velocity Limit") * TICKS_S_PER_VEL_UNIT)
+            v_ref = max(1.0, vel_limit * TICKS_S_PER_VEL_UNIT)
             cur = stall * (0.03 * math.copysign(1.0, v if v else a) + 0.1 * v / v_ref + 2e-6 * a)
+            cur = max(-stall, min(stall, cur))
         else:
             cur = 0.0
-        # MX-28 calls this item Present Load; same address and size
-        self._table[ct.ADDR_PRESENT_CURRENT : ct.ADDR_PRESENT_CURRENT + 2] = p2.encode_value(
-            int(round(max(-stall, min(stall, cur)))), 2)
-        self._set_raw("Present PWM", int(round(885 * max(-1.0, min(1.0, cur / stall * 3)))))
-        moving = int(now < self._plan_end_ns or abs(vel_units) > self._get("Moving Threshold"))
-        self._set_raw("Moving", moving)
-        in_pos = abs(self._get("Goal Position") - pos) <= self._get("Moving Threshold")
         profiling = now < self._plan_end_ns
+        moving = int(profiling or abs(vel_units) > threshold)
+        in_pos = abs(self._get("Goal Position") - pos) <= threshold
         status = (0x01 if in_pos and not profiling else 0) | (0x02 if profiling else 0)
         if self._segs:
             status |= 0x30 if len(self._segs) >= 2 else 0x20
-        self._set_raw("Moving Status", status)
-        self._set_raw("Realtime Tick", (now // 1_000_000) % 32768)
-        self._set_raw("Present Input Voltage", self._input_voltage)
-        self._set_raw("Present Temperature", self._temperature)
+        # MX-28 calls 126 Present Load; same address and size
+        self._DYN_FMT.pack_into(
+            self._table, 120,
+            (now // 1_000_000) % 32768, moving, status,
+            int(round(885 * max(-1.0, min(1.0, cur / stall * 3)))), int(round(cur)),
+            vel_units, pos,
+            int(round(prof_v / TICKS_S_PER_VEL_UNIT)), int(round(prof_p + self._turn_offset + homing)),
+            self._input_voltage, self._temperature,
+        )
 
     # ------------------------------------------------------------------ public: truth
     def motor_position_ticks(self, t_ns: int) -> float:
@@ -407,9 +435,10 @@ class SimServo:
         with self._lock:
             if length <= 0 or address < 0 or address + length > TABLE_BYTES:
                 return self._err(p2.ERR_DATA_RANGE), b""
-            now = self.clock()
-            self._advance(now)
-            self._refresh_dynamic(now)
+            if address + length > 120 and address < 147:
+                now = self.clock()
+                self._advance(now)
+                self._refresh_dynamic(now)
             return self._err(0), bytes(self._table[address : address + length])
 
     def _err(self, code: int) -> int:
@@ -421,7 +450,7 @@ class SimServo:
             return p2.ERR_DATA_LENGTH
         if address < 0 or address + len(data) > TABLE_BYTES:
             return p2.ERR_ACCESS
-        fields = self.spec.fields_overlapping(address, len(data))
+        fields = self._overlapping(address, len(data))
         if not fields:
             return p2.ERR_ACCESS
         covered = 0
@@ -478,7 +507,7 @@ class SimServo:
                 return self._err(err)
             now = self.clock()
             self._advance(now)
-            fields = self.spec.fields_overlapping(address, len(data))
+            fields = self._overlapping(address, len(data))
             old_torque = self.torque_enabled
             old_mode = self.operating_mode
             self._table[address : address + len(data)] = data

@@ -5,12 +5,15 @@ of 4 goal positions, through this project's driver (dynamixel-sdk underneath). T
 servos run in a subprocess by default (``stereotrack sim-servo``), so the simulator does not
 compete with the driver for the GIL, as a real bus would not; ``--in-process`` runs them in
 a thread of this process instead, for comparison. The SDK's own GroupSyncRead is timed too,
-side by side.
+side by side (on the driver's port handler: same timeouts and wait strategy). The machine's
+load average is printed with the numbers: on a shared 2-core machine the p99 is dominated by
+scheduling of the simulator process.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -32,6 +35,8 @@ def register(sub, group) -> None:
     p.add_argument("--servos", type=int, default=4, help="number of servos (default 4)")
     p.add_argument("--in-process", action="store_true", help="simulate the servos in a thread of this process")
     p.add_argument("--port", help="use this bus instead of starting a simulator (e.g. a real /dev/ttyUSB0)")
+    p.add_argument("--busy-poll", action="store_true",
+                   help="spin on the port while waiting for replies, as the SDK does (default: sleep in select())")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.set_defaults(func=run)
 
@@ -72,7 +77,7 @@ def run(args) -> int:
         proc, port = _start_subprocess_sim(ids)
         where = "subprocess (stereotrack sim-servo)"
     try:
-        with DynamixelBus(port) as bus:
+        with DynamixelBus(port, busy_poll=args.busy_poll) as bus:
             bus.require(ids)
             # fast profile: goals are reached, positions change every cycle
             bus.configure_extended_position(ids, profile_velocity=0, profile_acceleration=0)
@@ -123,13 +128,17 @@ def run(args) -> int:
         "sync_write": _stats_ms(t_write),
         "sdk_group_sync_read": _stats_ms(t_sdk),
         "faults": faults,
+        "wait": "busy-poll" if args.busy_poll else "select",
+        "load_avg_1min": os.getloadavg()[0],
+        "cpus": os.cpu_count(),
     }
     if args.json:
         from stereotrack.cli import print_json
 
         print_json(out)
     else:
-        print(f"control cycle, {len(ids)} servos, {len(t_cycle)} cycles, simulator: {where}")
+        print(f"control cycle, {len(ids)} servos, {len(t_cycle)} cycles, simulator: {where}, "
+              f"wait: {out['wait']}, load average {out['load_avg_1min']:.1f} on {out['cpus']} CPUs")
         print(f"{'':28s}{'median ms':>10s}{'p99 ms':>10s}{'max ms':>10s}")
         for key, label in (("cycle", "cycle (read + write)"), ("sync_read", "sync read (driver)"),
                            ("sync_write", "sync write (driver)"), ("sdk_group_sync_read", "GroupSyncRead (SDK)")):
