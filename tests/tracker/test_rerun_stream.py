@@ -390,3 +390,52 @@ def test_loop_results_round_trip_through_a_recording(tmp_path):
     _, f_tot, total = scalar_series(path, "timeseries/latency/total")
     assert len(total) == len(results)  # the loop's last stages made it into every row
     assert "world/gimbal1" in rec and "world/crane" in rec
+
+
+def test_sigint_leaves_a_readable_recording(tmp_path):
+    """A process streaming results gets SIGINT; its ``finally: close()`` flushes the file."""
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    path = tmp_path / "sigint.rrd"
+    ready = tmp_path / "ready"
+    script = f"""
+import sys, time, pathlib, dataclasses
+sys.path.insert(0, {str(Path(__file__).parent)!r})
+from test_rerun_stream import _results
+from tracker.rerun_stream import RerunPublisher
+pub = RerunPublisher(record_path={str(path)!r})
+pub.start(None)
+results = _results(100)
+try:
+    i = 0
+    while True:
+        pub.publish(dataclasses.replace(results[i % 100], frame_index=i))
+        i += 1
+        if i == 50:
+            pathlib.Path({str(ready)!r}).touch()
+        time.sleep(0.002)
+except KeyboardInterrupt:
+    pass
+finally:
+    pub.close()
+    print(pub.stats.sent, flush=True)
+"""
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=str(Path(__file__).parents[2]))
+    deadline = time.monotonic() + 60
+    while not ready.exists():
+        assert proc.poll() is None, proc.stderr.read()
+        assert time.monotonic() < deadline, "the publishing process did not start"
+        time.sleep(0.05)
+    time.sleep(0.5)
+    t1 = time.monotonic()
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=60)
+    assert time.monotonic() - t1 < 30, "close() after SIGINT took too long"
+    assert proc.returncode == 0, err
+    sent = int(out.split()[-1])
+    s = summarize(path)
+    assert s["frames"] == sent >= 50
