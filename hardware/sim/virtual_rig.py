@@ -154,6 +154,10 @@ class VirtualRig:
         if frame_rate_hz is not None:
             cam_defaults["frame_rate_hz"] = float(frame_rate_hz)
         self.camera_settings = SimCameraSettings.from_dict(cam_defaults)
+        # per-camera imaging overrides (cameras.camN.imaging: {noise_sigma_dn: ..., ...})
+        self.camera_settings_of = {
+            k: SimCameraSettings.from_dict({**cam_defaults, **(v.get("imaging") or {})}) for k, v in cams.items()
+        }
 
         # servos and gimbals
         from hardware.sim.dxl_bus import SimulatedBus
@@ -176,6 +180,9 @@ class VirtualRig:
             axes, servos = {}, {}
             for ax in ("pan", "tilt"):
                 a = g.get(ax) or {}
+                for key in ("servo_id", "omega", "q_m"):
+                    if key not in a:
+                        raise InputError(f"{w}.{ax}.{key}: missing")
                 sid = int(a["servo_id"])
                 sign = int(a.get("sign", 1))
                 rad_per_tick = 2 * np.pi / (TICKS_PER_MOTOR_TURN * gear)
@@ -233,7 +240,6 @@ class VirtualRig:
             self.scene.add("tip_board", self.boards["tip_board"], lambda t: self.crane.T_world_board(t),
                            present="tip_board" in present, px_per_m=3000.0)
         if "length_bar" in self.boards:
-            self._scene_cfg = scfg
             self.place_length_bar((scfg.get("length_bar") or {}).get("observation_angle_deg", 0.0),
                                   present="length_bar" in present)
         if "cross" in self.boards:
@@ -250,7 +256,7 @@ class VirtualRig:
         for tg in self.gimbals.values():
             cam = tg.model.camera
             self.cameras[cam] = SimCameraSource(
-                cam, self.true_cameras[cam], tg.T_world_cam, self.scene.items_world_over, self.camera_settings,
+                cam, self.true_cameras[cam], tg.T_world_cam, self.scene.items_world_over, self.camera_settings_of[cam],
                 on_frame=self._make_recorder(tg), seed=seed + 101 + len(self.cameras),
             )
         self._gimbal_of_camera = {tg.model.camera: g for g, tg in self.gimbals.items()}

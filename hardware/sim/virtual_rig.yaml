@@ -13,7 +13,7 @@ bus:
 cameras:
   # Basler scA1600-14gm-like: 1626x1236 mono, 4.4 um pixels, 12 mm lens -> f = 12e-3 / 4.4e-6 = 2727 px.
   # The two are deliberately a little different; principal points are a few px off the centre
-  # (812.5, 617.5).
+  # (812.5, 617.5). A camera may override `camera_defaults` with `imaging: {noise_sigma_dn: 3, ...}`.
   cam0:
     image_size: [1626, 1236]
     pixel_pitch_um: 4.4
