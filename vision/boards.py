@@ -713,17 +713,12 @@ def board_from_dict(d: dict, where: str = "board"):
     kind = d["type"]
     if kind in BOARD_TYPES:
         return BOARD_TYPES[kind].from_dict(d, where)
-    try:
+    if kind in ("chessboard", "charuco"):
         from vision import calib_boards
-    except ImportError:
-        calib_boards = None
-    if calib_boards is not None:
+
         fn = getattr(calib_boards, "board_from_dict", None)
         if fn is not None:
             return fn(d)
-        for obj in vars(calib_boards).values():
-            if isinstance(obj, type) and getattr(obj, "type_name", None) == kind and hasattr(obj, "from_dict"):
-                return obj.from_dict(d)
     raise InputError(f"{where}: unknown board type {kind!r}; valid: {', '.join(BOARD_TYPES)}, chessboard, charuco")
 
 

@@ -5,19 +5,22 @@ top-right, bottom-right, bottom-left of the marker as printed, clockwise in the 
 OpenCV's pixel convention ((0, 0) = centre of the top-left pixel), always in FULL-image pixels,
 also when a region of interest was searched.
 
-Sub-pixel refinement (``refine=``):
+Sub-pixel refinement (``refine=``), corner RMS on rendered 4-6 m crane-tip-board frames with
+noise 2 DN and blur 0.7 px (``stereotrack bench detect``):
 
-* ``"subpix"`` (default): ``cv2.cornerSubPix`` on each marker's corners with a window scaled to
-  the marker's module (cell) size, :data:`SUBPIX_WINDOW_MODULES` modules, capped at
-  :data:`SUBPIX_MAX_HALF_WIN_PX`; a corner that fails (cornerSubPix returns the start point when
-  it wanders out of its window, which happens when the window reaches the inner cells of small
-  markers) is retried with half the window. Tuned on rendered frames with ``stereotrack bench
-  detect --sweep``.
-* ``"opencv-subpix"``: OpenCV's own CORNER_REFINE_SUBPIX with :data:`SUBPIX_TUNING` (one fixed
-  window rule for all markers and no retry: small markers' corners can stay unrefined).
-* ``"contour"``: CORNER_REFINE_CONTOUR (lines fitted to the marker contour pixels).
-* ``"apriltag"``: CORNER_REFINE_APRILTAG (AprilTag's quad fitting).
-* ``"none"``: the polygon corners of the thresholded contour (biased by about half a pixel).
+* ``"subpix"`` (default, ~0.02 px): lines fitted to sub-pixel points of the four outer edges
+  of the marker's black border (50 % crossings of intensity profiles across each edge),
+  corners = intersections of neighbouring lines (:func:`_edge_corners`). Markers it cannot
+  refine (under 2.5 px per module, low contrast) fall back to ``"cornersubpix"``.
+* ``"cornersubpix"`` (~0.16 px): ``cv2.cornerSubPix`` on each marker's corners with a window
+  of :data:`SUBPIX_WINDOW_MODULES` modules, capped at :data:`SUBPIX_MAX_HALF_WIN_PX`; a corner
+  that fails (cornerSubPix returns its start point when it wanders out of the window, and a
+  wide window can lock onto the quiet zone's outer edge or an inner cell) is retried with half
+  the window. A blurred L-corner pulls cornerSubPix ~0.15 px inwards, which the edge fit avoids.
+* ``"opencv-subpix"`` (~0.16 px with :data:`SUBPIX_TUNING`): OpenCV's CORNER_REFINE_SUBPIX;
+  one window rule for all markers and no retry, so small markers' corners can stay unrefined.
+* ``"contour"`` (~0.70 px): CORNER_REFINE_CONTOUR. ``"apriltag"``: CORNER_REFINE_APRILTAG
+  (slow: seconds per frame). ``"none"`` (~0.72 px): the thresholded contour's corners.
 
 Dictionaries: any OpenCV predefined name (``DICT_4X4_250``, ``DICT_APRILTAG_36h11``, ...) or a
 custom dictionary in OpenCV's YAML format (``nmarkers``, ``markersize``, ``maxCorrectionBits``,
@@ -40,14 +43,15 @@ PREDEFINED_DICTIONARIES: dict[str, int] = {
 }
 
 REFINE_METHODS: dict[str, int] = {
+    "subpix": cv2.aruco.CORNER_REFINE_NONE,  # our edge-line fit, then detect() refines
+    "cornersubpix": cv2.aruco.CORNER_REFINE_NONE,  # our cornerSubPix pass
     "none": cv2.aruco.CORNER_REFINE_NONE,
-    "subpix": cv2.aruco.CORNER_REFINE_NONE,  # our own cornerSubPix pass, see detect()
     "opencv-subpix": cv2.aruco.CORNER_REFINE_SUBPIX,
     "contour": cv2.aruco.CORNER_REFINE_CONTOUR,
     "apriltag": cv2.aruco.CORNER_REFINE_APRILTAG,
 }
 
-#: Half window of the "subpix" pass, in modules of the marker, and its cap [px].
+#: Half window of the "cornersubpix" pass, in modules of the marker, and its cap [px].
 SUBPIX_WINDOW_MODULES = 0.8
 SUBPIX_MAX_HALF_WIN_PX = 9
 _SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 0.01)
@@ -163,6 +167,76 @@ def _gray(image: np.ndarray) -> np.ndarray:
     return img
 
 
+def _fit_line(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Total-least-squares line through points (N, 2): (centroid, unit direction)."""
+    c = P.sum(0) / len(P)
+    Q = P - c
+    sxx, syy, sxy = (Q[:, 0] ** 2).sum(), (Q[:, 1] ** 2).sum(), (Q[:, 0] * Q[:, 1]).sum()
+    theta = 0.5 * np.arctan2(2 * sxy, sxx - syy)  # principal axis of the 2x2 scatter matrix
+    return c, np.array([np.cos(theta), np.sin(theta)])
+
+
+def _edge_corners(img: np.ndarray, quad: np.ndarray, cells: int) -> np.ndarray | None:
+    """Edge-line refinement of one marker's contour corners (4, 2); None if it fails."""
+    vec = quad[[1, 2, 3, 0]] - quad
+    side = np.sqrt((vec**2).sum(1))
+    module = side.mean() / cells
+    if module < 2.5 or side.min() < 8:
+        return None
+    reach = float(min(max(0.6 * module, 1.5), 6.0))
+    d = vec / side[:, None]  # (4, 2) side directions
+    n = np.stack([d[:, 1], -d[:, 0]], 1)  # outward normals for clockwise corners (image y down)
+    S = max(8, int(side.min() / 1.5))
+    t = np.linspace(0.15, 0.85, S)
+    s = np.arange(-reach, reach + 1e-9, 0.25)
+    base = quad[:, None, :] + (t[None, :, None] * side[:, None, None]) * d[:, None, :]  # (4, S, 2)
+    pts = base[:, :, None, :] + s[None, None, :, None] * n[:, None, None, :]  # (4, S, P, 2)
+    P = len(s)
+    mx = pts[..., 0].reshape(4 * S, P).astype(np.float32)
+    my = pts[..., 1].reshape(4 * S, P).astype(np.float32)
+    prof = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float32)
+    q = max(2, P // 5)
+    lo = prof[:, :q].sum(1) / q
+    hi = prof[:, -q:].sum(1) / q
+    half = (lo + hi) / 2
+    above = prof >= half[:, None]
+    idx = np.argmax(above, axis=1)  # first sample at or above the mid level, from inside out
+    rows = np.arange(4 * S)
+    i1 = np.clip(idx, 1, P - 1)
+    a, b = prof[rows, i1 - 1], prof[rows, i1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        e = s[i1 - 1] + (half - a) / (b - a) * 0.25
+    good = ((hi - lo) > 20.0) & (idx > 0) & np.isfinite(e)
+    edge = base.reshape(4 * S, 2) + e[:, None] * np.repeat(n, S, axis=0)
+    lines = []
+    for k in range(4):
+        sel = slice(k * S, (k + 1) * S)
+        Pk = edge[sel][good[sel]]
+        if len(Pk) < 4:
+            return None
+        c0, dk = _fit_line(Pk)
+        for _ in range(2):
+            r = (Pk - c0) @ np.array([-dk[1], dk[0]])
+            keep = np.abs(r) <= max(3 * 1.4826 * np.median(np.abs(r - np.median(r))), 0.05)
+            if keep.all() or keep.sum() < 4:
+                break
+            Pk = Pk[keep]
+            c0, dk = _fit_line(Pk)
+        lines.append((c0, dk))
+    new = np.empty((4, 2))
+    for k in range(4):
+        (ca, da), (cb, db) = lines[k - 1], lines[k]
+        # ca + x da = cb + y db  ->  x = cross(cb - ca, db) / cross(da, db)
+        den = da[0] * db[1] - da[1] * db[0]
+        if abs(den) < 1e-3:
+            return None
+        w = cb - ca
+        new[k] = ca + (w[0] * db[1] - w[1] * db[0]) / den * da
+    if np.sqrt(((new - quad) ** 2).sum(1)).max() > max(0.5 * module, 2.0):
+        return None
+    return new
+
+
 class MarkerDetector:
     """ArUco/AprilTag detection with tuned sub-pixel corner refinement.
 
@@ -170,7 +244,9 @@ class MarkerDetector:
     ----------
     dictionary : OpenCV predefined dictionary name, or a ``cv2.aruco.Dictionary``
         (e.g. from :func:`dictionary_from_yaml`).
-    refine : one of :data:`REFINE_METHODS` (``"subpix"``, ``"contour"``, ``"apriltag"``, ``"none"``).
+    refine : one of :data:`REFINE_METHODS`: ``"subpix"`` (edge-line fit, default), ``"cornersubpix"``,
+        ``"opencv-subpix"``, ``"contour"``, ``"apriltag"``, ``"none"`` (see the module docstring).
+    window_modules, max_half_win_px : cornerSubPix window of ``"cornersubpix"`` and of the fallback.
     **tuning : any ``cv2.aruco.DetectorParameters`` field, e.g. ``cornerRefinementWinSize=5``.
 
     Examples
@@ -237,11 +313,38 @@ class MarkerDetector:
         ids = np.asarray(ids, dtype=int).ravel()
         c = np.asarray(corners, dtype=float).reshape(-1, 4, 2)
         if self.refine == "subpix":
+            c = self._refine_edges(img, c)
+        elif self.refine == "cornersubpix":
             c = self._refine(img, c)
         c[..., 0] += x0
         c[..., 1] += y0
         order = np.argsort(ids, kind="stable")
         return MarkerDetection(ids[order], c[order])
+
+    def _refine_edges(self, img: np.ndarray, corners: np.ndarray) -> np.ndarray:
+        """Corners as intersections of lines fitted to sub-pixel points of the outer marker edges.
+
+        Along each side (its middle 70 %), intensity profiles across the edge are sampled
+        (bilinear) from half a module inside the black border to half a module out into the
+        white quiet zone; the 50 % crossing between the two plateaus is the edge point (blur
+        and pixel integration are symmetric, so this is unbiased, unlike a corner detector on
+        a blurred L-corner, which is pulled inwards). A total-least-squares line per side, with
+        3-sigma outlier rejection, and the intersections of neighbouring lines give the corners.
+        A marker whose result moves more than half a module from the contour corners gets the
+        "cornersubpix" result instead.
+        """
+        cells = self.dictionary.markerSize + 2
+        out = corners.copy()
+        failed = []
+        for m in range(len(corners)):
+            new = _edge_corners(img, corners[m], cells)
+            if new is None:
+                failed.append(m)
+            else:
+                out[m] = new
+        if failed:
+            out[failed] = self._refine(img, corners[failed])
+        return out
 
     def _refine(self, img: np.ndarray, corners: np.ndarray) -> np.ndarray:
         """cornerSubPix per marker with a module-scaled window; halve the window on failure."""
@@ -261,8 +364,12 @@ class MarkerDetector:
                 inside = ((pts[:, 0, 0] >= win + 1) & (pts[:, 0, 0] <= cols - win - 2)
                           & (pts[:, 0, 1] >= win + 1) & (pts[:, 0, 1] <= rows - win - 2))
                 if inside.any():
+                    start_pts = pts[inside].reshape(-1, 2)
                     ref = cv2.cornerSubPix(img, pts[inside].copy(), (win, win), (-1, -1), _SUBPIX_CRITERIA).reshape(-1, 2)
-                    moved = np.any(ref != pts[inside].reshape(-1, 2), axis=1)
+                    shift = np.linalg.norm(ref - start_pts, axis=1)
+                    # Unchanged = cornerSubPix gave up; a long move = it locked onto another
+                    # feature (the quiet zone's outer edge, an inner cell). Retry smaller.
+                    moved = (shift > 0) & (shift <= max(1.5, 0.35 * module_px))
                     idx = todo[inside]
                     out[m, idx[moved]] = ref[moved]
                     done = set(idx[moved].tolist())

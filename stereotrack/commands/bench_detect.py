@@ -1,7 +1,8 @@
 """`stereotrack bench detect`: marker detection speed and corner accuracy on rendered frames.
 
 Times are wall-clock (median, p99) and this thread's CPU time (median; on a shared machine the
-CPU time is the better measure of the work). Frames of the crane-tip board at 4-6 m are rendered through the virtual rig's camera
+CPU time is the better measure of the work). "subpix" is the default edge-line refinement, "cornersubpix" the tuned
+cv2.cornerSubPix pass (see vision.markers). Frames of the crane-tip board at 4-6 m are rendered through the virtual rig's camera
 (1626x1236, fx = 2727 px, k1 = -0.1, mild tangential distortion; noise 2 DN, blur 0.7 px), so the
 true corner positions are known exactly (``CameraModel.project`` of the board corners). Detection
 is timed on the full frame and in a 300x300 region around the predicted tracked marker (its true
@@ -32,8 +33,8 @@ def register(sub, group) -> None:
     p.add_argument("--blur", type=float, default=0.7, help="optical blur sigma [px] (default 0.7)")
     p.add_argument("--threads", type=int, default=1, help="OpenCV threads (default 1)")
     p.add_argument("--seed", type=int, default=1, help="random seed (default 1)")
-    p.add_argument("--all-refine", action="store_true", help="also time contour and apriltag refinement")
-    p.add_argument("--sweep", action="store_true", help="also sweep the subpix window (accuracy only)")
+    p.add_argument("--all-refine", action="store_true", help="also time opencv-subpix, contour and apriltag (slow) refinement")
+    p.add_argument("--sweep", action="store_true", help="also sweep the cornerSubPix windows (accuracy only)")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.set_defaults(func=run)
 
@@ -91,15 +92,17 @@ def run_bench(frames=40, roi_size=300, noise=2.0, blur=0.7, seed=1, all_refine=F
     renderer = Renderer(cam)
     init_s = time.perf_counter() - t0
     rng = np.random.default_rng(seed)
-    refines = ["none", "subpix"] + (["contour", "apriltag"] if all_refine else [])
+    refines = ["none", "cornersubpix", "subpix"] + (["opencv-subpix", "contour", "apriltag"] if all_refine else [])
     detectors = {r: MarkerDetector(board.dictionary, refine=r) for r in refines}
     sweep_cfg = {}
     if sweep:
         for win in (3, 5, 7, 9, 11):
             for rel in (0.3, 0.8):
-                sweep_cfg[f"subpix win={win} rel={rel}"] = MarkerDetector(
-                    board.dictionary, refine="subpix", cornerRefinementWinSize=win, relativeCornerRefinmentWinSize=rel
+                sweep_cfg[f"opencv-subpix win={win} rel={rel}"] = MarkerDetector(
+                    board.dictionary, refine="opencv-subpix", cornerRefinementWinSize=win, relativeCornerRefinmentWinSize=rel
                 )
+        for wm in (0.4, 0.6, 0.8, 1.0):
+            sweep_cfg[f"cornersubpix {wm} modules"] = MarkerDetector(board.dictionary, refine="cornersubpix", window_modules=wm)
     modes = {f"{m}/{r}": {"t": [], "c": [], "e": [], "found": 0, "expected": 0} for m in ("full", "roi") for r in refines}
     sweep_res = {k: {"t": [], "e": [], "found": 0, "expected": 0} for k in sweep_cfg}
     ids, corners_b = board.all_corners()
@@ -201,7 +204,7 @@ def run(args) -> int:
           f"CPU median {res['render']['cpu_median_ms']:.2f} ms per frame "
           f"(renderer set-up {res['renderer_init_s']:.2f} s)")
     hdr = f"{'mode/refine':<28}{'median ms':>10}{'p99 ms':>9}{'CPU ms':>9}{'RMS px':>9}{'max px':>9}{'detected':>11}"
-    for title, table in (("detection", res["modes"]), ("subpix window sweep (full frame)", res.get("sweep", {}))):
+    for title, table in (("detection", res["modes"]), ("cornerSubPix window sweep (full frame)", res.get("sweep", {}))):
         if not table:
             continue
         print(title)

@@ -22,7 +22,7 @@ def register(sub, group) -> None:
         help="OpenCV predefined dictionary (e.g. DICT_6X6_250, DICT_APRILTAG_36h11) or a custom "
         "dictionary file in OpenCV's YAML format (default DICT_4X4_250)",
     )
-    p.add_argument("--refine", default="subpix", help="corner refinement: subpix (default), contour, apriltag, none")
+    p.add_argument("--refine", default="subpix", help="corner refinement: subpix (default: edge-line fit), cornersubpix, opencv-subpix, contour, apriltag, none")
     p.add_argument("--roi", help="search only inside X,Y,W,H [px]")
     p.add_argument("--out", help="picture with the detections drawn (default: <image>_detections.png next to the image)")
     p.add_argument("--no-picture", action="store_true", help="do not write the picture")

@@ -54,9 +54,11 @@ def corner_errors(detection, ids, truth, only=None):
     return np.concatenate(errs)
 
 
-def test_full_frame_accuracy_with_noise(frames):
+@pytest.mark.parametrize("refine, limit", [("subpix", 0.08), ("cornersubpix", 0.35), ("opencv-subpix", 0.35)])
+def test_full_frame_accuracy_with_noise(frames, refine, limit):
+    """Corner RMS vs rendered truth (measured: subpix 0.02 px, cornerSubPix 0.16 px, none 0.72 px)."""
     board, ids, data = frames
-    det = MarkerDetector(board.dictionary)
+    det = MarkerDetector(board.dictionary, refine=refine)
     raw = MarkerDetector(board.dictionary, refine="none")
     e, e_raw = [], []
     for img, truth in data:
@@ -66,7 +68,7 @@ def test_full_frame_accuracy_with_noise(frames):
         e_raw.append(corner_errors(raw.detect(img), ids, truth))
     rms = np.sqrt(np.mean(np.concatenate(e) ** 2))
     rms_raw = np.sqrt(np.mean(np.concatenate(e_raw) ** 2))
-    assert rms < 0.35
+    assert rms < limit
     assert rms < 0.5 * rms_raw  # refinement matters: unrefined contour corners are ~0.7 px off
 
 
@@ -84,7 +86,25 @@ def test_roi_accuracy_and_roi_equals_full_frame(frames):
         full = det.detect(img)
         # Same pixels, same start corners: the same refined corners, in full-image pixels.
         assert np.abs(in_roi.corners_of(board.tracked_id) - full.corners_of(board.tracked_id)).max() < 0.02
-    assert np.sqrt(np.mean(np.concatenate(e) ** 2)) < 0.35
+    assert np.sqrt(np.mean(np.concatenate(e) ** 2)) < 0.08
+
+
+def test_cornersubpix_retries_when_the_window_reaches_the_quiet_zone_edge():
+    """A label with a one-module quiet zone on a dark face: a wide window locks onto the label's
+    outer corner; the retry (and the edge fit) stay on the marker corner."""
+    d = get_dictionary("DICT_4X4_250")
+    module = 8
+    img = np.full((200, 200), 60, np.uint8)
+    label = cv2.copyMakeBorder(d.generateImageMarker(3, 6 * module, borderBits=1), module, module, module, module,
+                               cv2.BORDER_CONSTANT, value=230)
+    img[50 : 50 + 8 * module, 50 : 50 + 8 * module] = np.where(label > 0, 230, 20)
+    img = cv2.GaussianBlur(img, (0, 0), 0.7)
+    o = 50 + module - 0.5
+    expect = np.array([[o, o], [o + 6 * module, o], [o + 6 * module, o + 6 * module], [o, o + 6 * module]])
+    for refine in ("subpix", "cornersubpix"):
+        found = MarkerDetector(refine=refine, window_modules=1.2).detect(img)
+        assert found.ids.tolist() == [3]
+        assert np.abs(found.corners_px[0] - expect).max() < 0.3, refine
 
 
 def test_roi_outside_or_tiny_gives_nothing(frames):
