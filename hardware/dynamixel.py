@@ -143,11 +143,14 @@ class _PortHandler(sdk.PortHandler):
         return self.ser.read(length)
 
 
+SYSFS_USB_SERIAL = "/sys/bus/usb-serial/devices"
+
+
 def adapter_latency_ms(port: str) -> float | None:
     """The USB-serial adapter's latency timer in ms, 0 for a pty, None if unknown."""
     real = os.path.realpath(port)
     name = os.path.basename(real)
-    path = f"/sys/bus/usb-serial/devices/{name}/latency_timer"
+    path = os.path.join(SYSFS_USB_SERIAL, name, "latency_timer")
     try:
         with open(path) as fh:
             return float(fh.read().strip())
@@ -156,6 +159,11 @@ def adapter_latency_ms(port: str) -> float | None:
     if real.startswith("/dev/pts/") or "/pty" in real:
         return 0.0
     return None
+
+
+def adapter_latency_ms_for(port: str) -> float | None:
+    """Indirection so tests can stand in for a USB adapter."""
+    return adapter_latency_ms(port)
 
 
 def _to_unsigned(value: int, size: int) -> int:
@@ -227,7 +235,7 @@ class DynamixelBus:
         with self._lock:
             if self._port is not None:
                 return
-            lat = adapter_latency_ms(self.port)
+            lat = adapter_latency_ms_for(self.port)
             if lat is not None and lat > 1:
                 log.warning(
                     "%s: USB-serial latency timer is %g ms (> 1 ms): every reply waits that long "

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import pytest
 
+import hardware.dynamixel as dxl
 from hardware import control_tables as ct
 from hardware.dynamixel import BusSample, DynamixelBus, ServoError, ServoNotFoundError
 from hardware.sim.dxl_bus import SimulatedBus
@@ -344,3 +345,57 @@ def test_torque_off_after_signal(sig):
         if proc.poll() is None:
             proc.kill()
         sim.stop()
+
+
+# ---------------------------------------------------------------------- latency timers, CLI
+def test_latency_timer_warnings(tmp_path, monkeypatch, caplog):
+    (tmp_path / "ttyUSB7").mkdir()
+    (tmp_path / "ttyUSB7" / "latency_timer").write_text("16\n")
+    monkeypatch.setattr(dxl, "SYSFS_USB_SERIAL", str(tmp_path))
+    assert dxl.adapter_latency_ms("/dev/ttyUSB7") == 16.0
+    assert dxl.adapter_latency_ms("/dev/pts/3") == 0.0
+    assert dxl.adapter_latency_ms("/dev/ttyS9") is None
+    sim = SimulatedBus([SimServo(1)])
+    port = sim.start()
+    try:
+        # pretend the pty is an FTDI adapter with the factory 16 ms latency timer
+        monkeypatch.setattr(dxl, "adapter_latency_ms_for", lambda p: 16.0)
+        monkeypatch.setattr(dxl, "_sdk_latency_warned", False)
+        with caplog.at_level("WARNING", logger="hardware.dynamixel"):
+            bus = DynamixelBus(port)
+            bus.open()
+        text = caplog.text
+        assert "latency timer is 16 ms (> 1 ms)" in text and "latency_timer" in text
+        assert "dynamixel_sdk LATENCY_TIMER is 16 ms" in text
+        assert bus._port.latency_ms == 16.0  # our timeouts follow the adapter
+        bus.close()
+        caplog.clear()
+        monkeypatch.setattr(dxl, "adapter_latency_ms_for", dxl.adapter_latency_ms)
+        with caplog.at_level("WARNING", logger="hardware.dynamixel"):
+            with DynamixelBus(port) as bus:
+                assert bus.ping(1) == 311 and bus._port.latency_ms == 0.0
+        assert "latency timer" not in caplog.text  # a pty has none; the SDK warning is once
+    finally:
+        sim.stop()
+
+
+def test_bad_port_and_cli_errors(capsys):
+    from stereotrack.cli import main
+
+    with pytest.raises(ServoError, match="cannot open DYNAMIXEL port /dev/does-not-exist at 1000000 baud"):
+        DynamixelBus("/dev/does-not-exist").open()
+    assert main(["sim-servo", "--ids", "1,x"]) == 2
+    assert "stereotrack: error: --ids: expected comma-separated integers" in capsys.readouterr().err
+    assert main(["sim-servo", "--ids", "1,1"]) == 2
+
+
+def test_bench_servo_command_runs(capsys):
+    import json
+
+    from stereotrack.cli import main
+
+    assert main(["bench", "servo", "--cycles", "20", "--in-process", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["servos"] == 4 and out["cycles"] == 20 and out["simulator"] == "in-process thread"
+    for key in ("cycle", "sync_read", "sync_write", "sdk_group_sync_read"):
+        assert 0 < out[key]["median_ms"] <= out[key]["p99_ms"]
