@@ -430,6 +430,17 @@ def triangulate_pixels(
     Returns
     -------
     Triangulated
+
+    Examples
+    --------
+    >>> from vision.transforms import look_at, invert_T
+    >>> cam = CameraModel.from_fov(1626, 1236, 2727.0)
+    >>> Ts = [look_at([0, 0, 0], [2, 5, 0]), look_at([4, 0, 0], [2, 5, 0])]
+    >>> p = np.array([[2.0, 5.0, 0.1]])
+    >>> uv = [cam.project_world(invert_T(T), p) for T in Ts]
+    >>> r = triangulate_pixels([cam, cam], Ts, uv, "optimal")
+    >>> r.p_world_m.round(9).tolist(), r.residual_kind
+    ([[2.0, 5.0, 0.1]], 'reproj_rms_px')
     """
     _check_views(cameras, T_world_cams, uv_px)
     V = len(cameras)
