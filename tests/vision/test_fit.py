@@ -420,3 +420,11 @@ def test_generic_ransac_fits_a_2d_line_with_outliers():
         assert r.n_trials >= 1 and r.threshold > 0
     with pytest.raises(EstimationError, match="min_samples"):
         ransac(fit, res, data, 0)
+
+
+def test_docstring_examples():
+    import doctest
+
+    import vision.fit
+
+    assert doctest.testmod(vision.fit).failed == 0

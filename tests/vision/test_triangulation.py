@@ -322,3 +322,11 @@ def test_rotated_rig_gives_rotated_points():
         a = triangulate_pixels([cam] * 3, Ts, uv, m).p_world_m
         b = triangulate_pixels([cam] * 3, [G @ T for T in Ts], uv, m).p_world_m
         assert np.abs(b - (a @ G[:3, :3].T + G[:3, 3])).max() < 1e-9
+
+
+def test_docstring_examples():
+    import doctest
+
+    import vision.triangulation
+
+    assert doctest.testmod(vision.triangulation).failed == 0
