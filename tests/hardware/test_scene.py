@@ -77,7 +77,7 @@ def test_tip_in_world_is_on_the_slewing_circle(slew, boom):
     p_crane = apply_T(invert_T(T_WC), crane.tip_world_m(state=s))
     assert np.hypot(p_crane[0], p_crane[1]) == pytest.approx(float(GEOM.radius_m(boom)), abs=1e-9)
     assert p_crane[2] == pytest.approx(float(GEOM.height_m(boom)), abs=1e-9)
-    assert np.arctan2(p_crane[1], p_crane[0]) == pytest.approx(slew if GEOM.radius_m(boom) > 0 else slew, abs=1e-9)
+    assert np.arctan2(p_crane[1], p_crane[0]) == pytest.approx(slew, abs=1e-9)
     # the board's tip point lands exactly on the tip
     b = crane.board
     assert np.allclose(apply_T(crane.T_world_board(state=s), b.tip_point_m), crane.tip_world_m(state=s), atol=1e-12)

@@ -194,3 +194,18 @@ def test_sim_snapshot_command(tmp_path, capsys):
     assert len(arrays["seq"]) >= 2 and meta["rig"]["provenance"] == "simulator-truth"
     assert cli_main(["sim", "snapshot", "--out", str(out), "--boom-deg", "20"]) == 2  # outside 45..125: one-line error
     assert "boom-deg" in capsys.readouterr().err
+
+
+def test_prerendered_benchmark_mode(config):
+    vr = VirtualRig(config, boards={})
+    vr.start(cameras=False, motion=False)
+    try:
+        vr.prerender(4, replay_rate_hz=100.0)
+        vr.start_cameras()
+        for src in vr.cameras.values():
+            frames = [src.read(timeout_s=2.0) for _ in range(8)]
+            assert all(f is not None for f in frames) and frames[0].image.shape == (1236, 1626)
+            assert [f.seq for f in frames] == sorted(f.seq for f in frames)
+    finally:
+        vr.stop()
+    assert len(vr.truth) == 0  # replayed frames have no truth
