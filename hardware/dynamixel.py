@@ -23,9 +23,25 @@ servo and what went wrong, in the sample and in :attr:`DynamixelBus.faults`. The
 servos are still read. A status packet with the alert bit set gets its Hardware Error Status
 decoded (input voltage, overheating, motor encoder, electrical shock, overload).
 
+Late replies. After a timeout the retry's transmit flushes the input buffer (the SDK does),
+but a reply still in flight then may be taken as the answer to the retry: its values are at
+most one timeout older than ``t_ns`` says. Real servos answer within microseconds or not at
+all, so this only matters with injected delays or a starved simulator.
+
 Shutdown. :meth:`DynamixelBus.close` turns torque off on every servo this bus touched. It is
 also registered with :mod:`atexit`, which runs after Ctrl-C (``KeyboardInterrupt``) and, since
 :meth:`open` installs a SIGTERM handler raising ``SystemExit`` if none is set, after SIGTERM.
+
+Example
+-------
+>>> from hardware.sim.dxl_bus import make_bus
+>>> sim = make_bus([1, 2]); port = sim.start()
+>>> with DynamixelBus(port) as bus:                 # doctest: +SKIP
+...     bus.require([1, 2])                          # ServoNotFoundError names silent ids
+...     bus.configure_extended_position([1, 2], profile_velocity=100, profile_acceleration=50)
+...     bus.sync_write_goal_positions({1: 12288, 2: -4096})
+...     s = bus.sync_read_state([1, 2])              # s.positions, s.t_ns, s.faults
+>>> sim.stop()
 """
 
 from __future__ import annotations
