@@ -119,6 +119,10 @@ class StereoResult:
         RMS residual of the rigid board fit [m].
     gated : bool
         True when the filter rejected this frame's tip measurement as an outlier.
+    t_exposure_ns : dict[str, int]
+        Per camera: the frame's own mid-exposure timestamp [ns] (``t_ns`` is their mean).
+    seq : dict[str, int]
+        Per camera: the frame's sequence number at its source.
     """
 
     frame_index: int
@@ -143,6 +147,8 @@ class StereoResult:
     reproj_err_px: np.ndarray = field(default_factory=_empty_residual)
     fit_rms_m: float | None = None
     gated: bool = False
+    t_exposure_ns: dict[str, int] = field(default_factory=dict)
+    seq: dict[str, int] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
