@@ -9,7 +9,8 @@ A daemon thread reads the pty master, frames instruction packets
 after garbage or a truncated packet) and answers as real servos do:
 
 - PING (unicast; broadcast: every servo answers in id order), READ, WRITE, REG WRITE,
-  ACTION, SYNC READ, SYNC WRITE, BULK READ, BULK WRITE, REBOOT, FACTORY RESET, CLEAR;
+  ACTION, SYNC READ, SYNC WRITE, BULK READ, BULK WRITE, REBOOT, FACTORY RESET, CLEAR,
+  and the newer FAST SYNC READ / FAST BULK READ (one combined status packet);
 - Status Return Level (0: PING only, 1: PING and reads, 2: all) and Return Delay Time
   (2 us units) are honoured; broadcast writes get no status;
 - error replies: CRC error (0x03) for a damaged packet addressed to a servo, instruction
@@ -290,6 +291,12 @@ class SimulatedBus:
             self._send([(s, p2.build_status(s.id, s._err(0), p2.u16(s.spec.model_number)
                                             + bytes([s.spec.firmware_version]))) for s in targets])
             return
+        if inst in (p2.INST_FAST_SYNC_READ, p2.INST_FAST_BULK_READ):
+            if bcast:
+                self._fast_read(inst, prm)
+            else:
+                self._unicast_error(sid, p2.ERR_INSTRUCTION)
+            return
         if inst in (p2.INST_SYNC_READ, p2.INST_BULK_READ, p2.INST_SYNC_WRITE, p2.INST_BULK_WRITE):
             if not bcast:
                 self._unicast_error(sid, p2.ERR_INSTRUCTION)
@@ -388,6 +395,42 @@ class SimulatedBus:
                     err, data = s.read(addr, length)
                     replies.append((s, p2.build_status(s.id, err, data)))
         self._send(replies)
+
+    def _fast_read(self, inst: int, prm: bytes) -> None:
+        """FAST SYNC READ / FAST BULK READ: all servos answer in ONE status packet (id 0xFE).
+
+        Layout (as dynamixel_sdk parses it): header, 0xFE, length, 0x55, then per servo
+        ``error, id, data, crc`` where each crc is that of the packet so far and the last one
+        is the packet's CRC. Servos that are absent leave their slot out (the client then
+        sees a short packet and reports it).
+        """
+        items: list[tuple[int, int, int]] = []
+        if inst == p2.INST_FAST_SYNC_READ:
+            if len(prm) < 5:
+                return
+            addr, length = prm[0] | prm[1] << 8, prm[2] | prm[3] << 8
+            items = [(sid, addr, length) for sid in prm[4:]]
+        else:
+            if len(prm) % 5:
+                return
+            items = [(prm[i], prm[i + 1] | prm[i + 2] << 8, prm[i + 3] | prm[i + 4] << 8)
+                     for i in range(0, len(prm), 5)]
+        parts: list[tuple[SimServo, bytes]] = []
+        for sid, addr, length in items:
+            for s in self._present(sid):
+                if s.status_return_level >= 1:
+                    err, data = s.read(addr, length)
+                    parts.append((s, bytes([err, s.id]) + data.ljust(length, b"\x00")))
+        if not parts:
+            return
+        total_params = sum(len(d) + 2 for _, d in parts) - 2
+        pkt = bytearray(p2.HEADER + bytes([p2.BROADCAST_ID]) + p2.u16(total_params + 3) + bytes([p2.INST_STATUS]))
+        for _, d in parts:
+            pkt += d
+            crc = p2.crc16(pkt)
+            pkt += bytes([crc & 0xFF, crc >> 8])
+        first = parts[0][0]
+        self._send([(first, bytes(pkt))])
 
     def _sync_write(self, prm: bytes) -> None:
         if len(prm) < 4:

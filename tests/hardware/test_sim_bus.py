@@ -417,3 +417,30 @@ def test_stuffed_replies_through_sdk(bus, monkeypatch):
         assert b.servo(2)._get("Goal Position") == -131073
     finally:
         ph.closePort()
+
+
+def test_fast_sync_and_bulk_read_through_sdk(bus, monkeypatch):
+    import dynamixel_sdk as sdk
+
+    b, _ = bus
+    monkeypatch.setattr(sdk.port_handler, "LATENCY_TIMER", 100)
+    for s in b.servos:
+        s.write(116, p2.u32(100 * s.id))
+    ph = sdk.PortHandler(b.port)
+    assert ph.openPort()
+    pk = sdk.PacketHandler(2.0)
+    try:
+        g = sdk.GroupSyncRead(ph, pk, 116, 4)
+        for sid in (1, 2, 3):
+            g.addParam(sid)
+        assert g.fastSyncRead() == sdk.COMM_SUCCESS
+        assert [g.getData(sid, 116, 4) for sid in (1, 2, 3)] == [100, 200, 300]
+        gb = sdk.GroupBulkRead(ph, pk)
+        assert gb.addParam(1, 116, 4) and gb.addParam(3, 146, 1)
+        assert gb.fastBulkRead() == sdk.COMM_SUCCESS
+        assert gb.getData(1, 116, 4) == 100 and gb.getData(3, 146, 1) == 35
+        # and the standard group reads of the SDK
+        assert g.txRxPacket() == sdk.COMM_SUCCESS and g.getData(2, 116, 4) == 200
+        assert gb.txRxPacket() == sdk.COMM_SUCCESS and gb.getData(3, 146, 1) == 35
+    finally:
+        ph.closePort()
