@@ -440,9 +440,23 @@ class DynamixelBus:
             return model
 
     def identify(self, servo_id: int) -> ServoInfo:
-        """Model number and name, firmware version."""
+        """Model number and name, firmware version.
+
+        Also makes sure the servo acknowledges writes: a Status Return Level below 2 (set by
+        another program) would make every write look like a timeout, so it is set back to 2.
+        """
         with self._lock:
             model = self.ping(servo_id)
+            port = self._require_port()
+            port.is_using = False
+            level, result, _ = self._ph.read1ByteTxRx(port, servo_id, ct.ADDR_STATUS_RETURN_LEVEL)
+            if result != sdk.COMM_SUCCESS or level < 2:
+                level = 0 if result != sdk.COMM_SUCCESS else level
+                log.warning("servo %d on %s: Status Return Level was %d; setting it to 2 so writes "
+                            "are acknowledged", servo_id, self.port, level)
+                port.is_using = False
+                self._ph.write1ByteTxOnly(port, servo_id, ct.ADDR_STATUS_RETURN_LEVEL, 2)
+                time.sleep(0.001)
             fw = self.read(servo_id, ct.ADDR_FIRMWARE_VERSION, 1)
             info = ServoInfo(servo_id, model, ct.model_name(model), fw)
             self._info[servo_id] = info

@@ -219,6 +219,17 @@ def test_close_turns_torque_off(env):
 
 
 # ---------------------------------------------------------------------- faults (simulator)
+def test_status_return_level_restored(sim_env, caplog):
+    bus, sim = sim_env.bus, sim_env.sim
+    for level in (0, 1):
+        sim.servo(2).write(ct.ADDR_STATUS_RETURN_LEVEL, bytes([level]))
+        with caplog.at_level("WARNING", logger="hardware.dynamixel"):
+            assert bus.identify(2).model_number == 311
+        assert f"Status Return Level was {level}" in caplog.text
+        assert sim.servo(2).status_return_level == 2
+        bus.write(2, ct.ADDR_LED, 1, 1)  # acknowledged again
+
+
 def test_silenced_servo_reported_after_bounded_retries(sim_env):
     bus, sim = sim_env.bus, sim_env.sim
     sim.faults.silence(2, 0.5)
