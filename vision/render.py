@@ -142,6 +142,7 @@ class _Level:
     scale: float
     offset: float
     interp: int
+    uniform: float | None = None  # the single texel value of a plain texture
 
 
 def _next_level(lv: _Level) -> _Level:
@@ -149,7 +150,7 @@ def _next_level(lv: _Level) -> _Level:
     # (sigma ~0.6 new texels) anti-aliases; bicubic sampling keeps a step edge's 50 % crossing
     # within 0.01 texel (bilinear sampling of the same level: 0.05 texel; lossless 2x2 halving
     # of hard edges sampled bilinearly aliases: 0.05 px RMS corner error, measured).
-    return _Level(cv2.pyrDown(lv.texture), lv.scale / 2, lv.offset / 2, cv2.INTER_CUBIC)
+    return _Level(cv2.pyrDown(lv.texture), lv.scale / 2, lv.offset / 2, cv2.INTER_CUBIC, lv.uniform)
 
 
 def _undistort_all_pixels(camera: CameraModel, step: int = _GRID_STEP_PX) -> tuple[np.ndarray, np.ndarray]:
@@ -205,7 +206,8 @@ def _mip_levels(texture: np.ndarray, level: int) -> list[_Level]:
             _MIP_CACHE.move_to_end(key)
             levels = hit[1]
         else:
-            levels = [_Level(texture, 1.0, 0.0, cv2.INTER_CUBIC)]
+            lo, hi = int(texture.min()), int(texture.max())
+            levels = [_Level(texture, 1.0, 0.0, cv2.INTER_CUBIC, float(lo) if lo == hi else None)]
     grew = False
     while len(levels) <= level and min(levels[-1].texture.shape) > 1:
         levels = levels + [_next_level(levels[-1])]
@@ -471,20 +473,26 @@ class Renderer:
 
     def _roi(self, corners_cam: np.ndarray) -> list[int] | None:
         """Pixel box [x0, y0, x1, y1) that contains the image of a quad given in the camera frame."""
-        poly = _clip_polygon(corners_cam, 2, _Z_NEAR_M, True)
+        poly = corners_cam if corners_cam[:, 2].min() > _Z_NEAR_M else _clip_polygon(corners_cam, 2, _Z_NEAR_M, True)
         if len(poly) < 3:
             return None
         ab = poly[:, :2] / poly[:, 2:3]
         a0, a1, b0, b1 = self._box
         da, db = 0.02 * (a1 - a0), 0.02 * (b1 - b0)
-        # Clip in the normalised plane to (a little more than) what the sensor sees, so the
-        # distortion polynomial is only evaluated where it is monotonic.
-        ab = _clip_polygon(ab, 0, a0 - da, True)
-        ab = _clip_polygon(ab, 0, a1 + da, False)
-        ab = _clip_polygon(ab, 1, b0 - db, True)
-        ab = _clip_polygon(ab, 1, b1 + db, False)
-        if len(ab) < 3:
-            return None
+        lo_a, hi_a, lo_b, hi_b = a0 - da, a1 + da, b0 - db, b1 + db
+        amin, bmin = ab.min(0)
+        amax, bmax = ab.max(0)
+        if amax < lo_a or amin > hi_a or bmax < lo_b or bmin > hi_b:
+            return None  # entirely outside the field of view
+        if amin < lo_a or amax > hi_a or bmin < lo_b or bmax > hi_b:
+            # Clip in the normalised plane to (a little more than) what the sensor sees, so
+            # the distortion polynomial is only evaluated where it is monotonic.
+            ab = _clip_polygon(ab, 0, lo_a, True)
+            ab = _clip_polygon(ab, 0, hi_a, False)
+            ab = _clip_polygon(ab, 1, lo_b, True)
+            ab = _clip_polygon(ab, 1, hi_b, False)
+            if len(ab) < 3:
+                return None
         s = np.linspace(0.0, 1.0, _EDGE_SAMPLES, endpoint=False)[:, None]
         dense = np.concatenate([ab[i] + s * (ab[(i + 1) % len(ab)] - ab[i]) for i in range(len(ab))])
         uv = self.camera.normalized_to_pixels(self.camera.distort_normalized(dense))
@@ -552,8 +560,11 @@ class Renderer:
             cv2.bitwise_and(mask, cv2.compare(wz, wbuf, cv2.CMP_GT), dst=mask)
         if not cv2.countNonZero(mask):
             return None
-        sampled = cv2.remap(lv.texture, uv, None, lv.interp, borderMode=cv2.BORDER_REPLICATE)
-        cv2.accumulateWeighted(sampled, canvas[y0:y1, x0:x1], 1.0, mask=mask)
+        if lv.uniform is not None:
+            canvas[y0:y1, x0:x1][mask != 0] = lv.uniform  # a plain face: nothing to sample
+        else:
+            sampled = cv2.remap(lv.texture, uv, None, lv.interp, borderMode=cv2.BORDER_REPLICATE)
+            cv2.accumulateWeighted(sampled, canvas[y0:y1, x0:x1], 1.0, mask=mask)
         if wz is not None:
             cv2.copyTo(wz, mask, wbuf)
         else:
