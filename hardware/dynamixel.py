@@ -395,9 +395,12 @@ class DynamixelBus:
         now = time.monotonic_ns()
         cached = self._hw_status.get(servo_id)
         if cached is None or now - cached[1] > 500_000_000:
-            status, result, _ = self._ph.read1ByteTxRx(self._require_port(), servo_id,
-                                                       ct.ADDR_HARDWARE_ERROR_STATUS)
-            if result != sdk.COMM_SUCCESS:
+            port = self._require_port()
+            port.is_using = False
+            data, result, _ = self._ph.readTxRx(port, servo_id, ct.ADDR_HARDWARE_ERROR_STATUS, 1)
+            if result == sdk.COMM_SUCCESS and len(data) == 1:
+                status = data[0]
+            else:
                 status = cached[0] if cached else 0
             self._hw_status[servo_id] = (status, now)
             cached = self._hw_status[servo_id]
@@ -407,11 +410,19 @@ class DynamixelBus:
 
     def read(self, servo_id: int, address: int, size: int, *, signed: bool = False) -> int:
         """Read one 1/2/4-byte item (retries on timeouts/corrupt replies)."""
-        fn = {1: self._ph.read1ByteTxRx, 2: self._ph.read2ByteTxRx, 4: self._ph.read4ByteTxRx}[size]
+        if size not in (1, 2, 4):
+            raise ValueError(f"size must be 1, 2 or 4 bytes, got {size}")
         with self._lock:
             what = f"read {self._item_name(servo_id, address)}"
-            value, _, error = self._txrx(servo_id, what, fn, address)
+            # readTxRx, not readNByteTxRx: the latter indexes the data of an error status
+            # (which has none) and raises IndexError
+            data, _, error = self._txrx(servo_id, what, self._ph.readTxRx, address, size)
             self._check_error(servo_id, error, "read", address=address)
+            if len(data) != size:
+                self._fault(servo_id, "protocol", f"{what}: {len(data)} data bytes, expected {size}")
+                raise ServoError(f"servo {servo_id} on {self.port}: {what}: reply has {len(data)} "
+                                 f"data bytes, expected {size}")
+        value = int.from_bytes(bytes(data), "little")
         return _to_signed(value, size) if signed else value
 
     def write(self, servo_id: int, address: int, size: int, value: int) -> None:
@@ -449,9 +460,9 @@ class DynamixelBus:
             model = self.ping(servo_id)
             port = self._require_port()
             port.is_using = False
-            level, result, _ = self._ph.read1ByteTxRx(port, servo_id, ct.ADDR_STATUS_RETURN_LEVEL)
-            if result != sdk.COMM_SUCCESS or level < 2:
-                level = 0 if result != sdk.COMM_SUCCESS else level
+            data, result, _ = self._ph.readTxRx(port, servo_id, ct.ADDR_STATUS_RETURN_LEVEL, 1)
+            level = data[0] if result == sdk.COMM_SUCCESS and len(data) == 1 else 0
+            if level < 2:
                 log.warning("servo %d on %s: Status Return Level was %d; setting it to 2 so writes "
                             "are acknowledged", servo_id, self.port, level)
                 port.is_using = False

@@ -168,6 +168,9 @@ def test_out_of_range_writes_name_servo_item_value(env):
         bus.write(sid, ct.ADDR_GOAL_POSITION, 4, 2_000_000)
     with pytest.raises(ServoError, match=r"Operating Mode \(address 11\) = 3 refused: access error \(EEPROM"):
         bus.write(sid, ct.ADDR_OPERATING_MODE, 1, 3)  # torque is on
+    if env.sim is not None:  # a read past the table: error status without data
+        with pytest.raises(ServoError, match=rf"servo {sid} .*read address 700 refused: data range error"):
+            bus.read(sid, 700, 4)
     try:
         bus.configure_position([sid], profile_velocity=0, profile_acceleration=0, min_ticks=0, max_ticks=3000)
         with pytest.raises(ServoError, match=r"= 3500 refused: data limit error \(position limits 0..3000\)"):
