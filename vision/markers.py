@@ -167,74 +167,111 @@ def _gray(image: np.ndarray) -> np.ndarray:
     return img
 
 
-def _fit_line(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Total-least-squares line through points (N, 2): (centroid, unit direction)."""
-    c = P.sum(0) / len(P)
-    Q = P - c
-    sxx, syy, sxy = (Q[:, 0] ** 2).sum(), (Q[:, 1] ** 2).sum(), (Q[:, 0] * Q[:, 1]).sum()
-    theta = 0.5 * np.arctan2(2 * sxy, sxx - syy)  # principal axis of the 2x2 scatter matrix
-    return c, np.array([np.cos(theta), np.sin(theta)])
+_EDGE_SAMPLES = 16  # profiles per side
+_EDGE_STEPS = 17  # samples per profile
 
 
-def _edge_corners(img: np.ndarray, quad: np.ndarray, cells: int) -> np.ndarray | None:
-    """Edge-line refinement of one marker's contour corners (4, 2); None if it fails."""
-    vec = quad[[1, 2, 3, 0]] - quad
-    side = np.sqrt((vec**2).sum(1))
-    module = side.mean() / cells
-    if module < 2.5 or side.min() < 8:
-        return None
-    reach = float(min(max(0.6 * module, 1.5), 6.0))
-    d = vec / side[:, None]  # (4, 2) side directions
-    n = np.stack([d[:, 1], -d[:, 0]], 1)  # outward normals for clockwise corners (image y down)
-    S = max(8, int(side.min() / 1.5))
+def _weighted_lines(P: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted total-least-squares lines: points (L, S, 2), weights (L, S) -> centroids, directions (L, 2)."""
+    sw = w.sum(1, keepdims=True)
+    c = (P * w[..., None]).sum(1) / sw
+    Q = P - c[:, None, :]
+    sxx = (w * Q[..., 0] ** 2).sum(1)
+    syy = (w * Q[..., 1] ** 2).sum(1)
+    sxy = (w * Q[..., 0] * Q[..., 1]).sum(1)
+    theta = 0.5 * np.arctan2(2 * sxy, sxx - syy)  # principal axis of each 2x2 scatter matrix
+    return c, np.stack([np.cos(theta), np.sin(theta)], -1)
+
+
+def _row_median(x: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Median of the valid entries of each row of (L, S) -> (L, 1) (np.nanmedian is 10x slower)."""
+    k = valid.sum(1)
+    srt = np.sort(np.where(valid, x, np.inf), axis=1)
+    rows = np.arange(len(x))
+    lo = srt[rows, np.maximum((k - 1) // 2, 0)]
+    hi = srt[rows, np.maximum(k // 2, 0)]
+    return np.where(k > 0, (lo + hi) / 2, 0.0)[:, None]
+
+
+def _edge_corners(img: np.ndarray, quads: np.ndarray, cells: int) -> tuple[np.ndarray, np.ndarray]:
+    """Edge-line refinement of contour corners, all markers at once.
+
+    Parameters
+    ----------
+    img : (rows, cols) uint8.
+    quads : (M, 4, 2) contour corners, clockwise in the image (OpenCV order).
+    cells : cells per marker side, border included.
+
+    Returns
+    -------
+    corners : (M, 4, 2) refined corners (the input where it failed).
+    ok : (M,) bool, refinement succeeded.
+    """
+    M = len(quads)
+    S, P = _EDGE_SAMPLES, _EDGE_STEPS
+    vec = quads[:, [1, 2, 3, 0]] - quads  # (M, 4, 2)
+    side = np.sqrt((vec**2).sum(-1))  # (M, 4)
+    module = side.mean(1) / cells  # (M,)
+    reach = np.clip(0.6 * module, 1.5, 6.0)  # half a module in, half out: border and quiet zone
+    d = vec / np.maximum(side, 1e-9)[..., None]
+    n = np.stack([d[..., 1], -d[..., 0]], -1)  # outward normals for clockwise corners (y down)
     t = np.linspace(0.15, 0.85, S)
-    s = np.arange(-reach, reach + 1e-9, 0.25)
-    base = quad[:, None, :] + (t[None, :, None] * side[:, None, None]) * d[:, None, :]  # (4, S, 2)
-    pts = base[:, :, None, :] + s[None, None, :, None] * n[:, None, None, :]  # (4, S, P, 2)
-    P = len(s)
-    mx = pts[..., 0].reshape(4 * S, P).astype(np.float32)
-    my = pts[..., 1].reshape(4 * S, P).astype(np.float32)
+    u = np.linspace(-1.0, 1.0, P)
+    base = quads[:, :, None, :] + (t[None, None, :, None] * side[..., None, None]) * d[:, :, None, :]  # (M,4,S,2)
+    off = u[None, :] * reach[:, None]  # (M, P) offsets along the normal [px]
+    pts = base[:, :, :, None, :] + off[:, None, None, :, None] * n[:, :, None, None, :]  # (M,4,S,P,2)
+    mx = pts[..., 0].reshape(-1, P).astype(np.float32)
+    my = pts[..., 1].reshape(-1, P).astype(np.float32)
     prof = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float32)
-    q = max(2, P // 5)
-    lo = prof[:, :q].sum(1) / q
-    hi = prof[:, -q:].sum(1) / q
+    q = P // 5
+    lo = prof[:, :q].mean(1)
+    hi = prof[:, -q:].mean(1)
     half = (lo + hi) / 2
     above = prof >= half[:, None]
     idx = np.argmax(above, axis=1)  # first sample at or above the mid level, from inside out
-    rows = np.arange(4 * S)
+    rows = np.arange(len(prof))
     i1 = np.clip(idx, 1, P - 1)
     a, b = prof[rows, i1 - 1], prof[rows, i1]
+    step = np.repeat(2 * reach / (P - 1), 4 * S)
     with np.errstate(divide="ignore", invalid="ignore"):
-        e = s[i1 - 1] + (half - a) / (b - a) * 0.25
+        e = np.repeat(off[:, 0], 4 * S) + (i1 - 1 + (half - a) / (b - a)) * step
     good = ((hi - lo) > 20.0) & (idx > 0) & np.isfinite(e)
-    edge = base.reshape(4 * S, 2) + e[:, None] * np.repeat(n, S, axis=0)
-    lines = []
-    for k in range(4):
-        sel = slice(k * S, (k + 1) * S)
-        Pk = edge[sel][good[sel]]
-        if len(Pk) < 4:
-            return None
-        c0, dk = _fit_line(Pk)
-        for _ in range(2):
-            r = (Pk - c0) @ np.array([-dk[1], dk[0]])
-            keep = np.abs(r) <= max(3 * 1.4826 * np.median(np.abs(r - np.median(r))), 0.05)
-            if keep.all() or keep.sum() < 4:
-                break
-            Pk = Pk[keep]
-            c0, dk = _fit_line(Pk)
-        lines.append((c0, dk))
-    new = np.empty((4, 2))
-    for k in range(4):
-        (ca, da), (cb, db) = lines[k - 1], lines[k]
-        # ca + x da = cb + y db  ->  x = cross(cb - ca, db) / cross(da, db)
-        den = da[0] * db[1] - da[1] * db[0]
-        if abs(den) < 1e-3:
-            return None
-        w = cb - ca
-        new[k] = ca + (w[0] * db[1] - w[1] * db[0]) / den * da
-    if np.sqrt(((new - quad) ** 2).sum(1)).max() > max(0.5 * module, 2.0):
-        return None
-    return new
+    e = np.where(good, e, 0.0)
+    edge = base.reshape(-1, 2) + e[:, None] * np.repeat(n.reshape(-1, 2), S, axis=0)
+    edge = edge.reshape(M * 4, S, 2)
+    w = good.reshape(M * 4, S).astype(float)
+    c, dirs = _weighted_lines(edge, np.maximum(w, 1e-12))
+    for _ in range(2):
+        # Drop points more than 3 robust sigmas off their line, refit.
+        r = ((edge - c[:, None, :]) * np.stack([-dirs[:, 1], dirs[:, 0]], -1)[:, None, :]).sum(-1)
+        med = _row_median(r, w > 0)
+        mad = _row_median(np.abs(r - med), w > 0)
+        keep = (w > 0) & (np.abs(r - med) <= np.maximum(3 * 1.4826 * mad, 0.05))
+        if np.array_equal(keep, w > 0):
+            break
+        w = keep.astype(float)
+        c, dirs = _weighted_lines(edge, np.maximum(w, 1e-12))
+    enough = (w.reshape(M, 4, S).sum(-1) >= 4).all(1)
+    c = c.reshape(M, 4, 2)
+    dirs = dirs.reshape(M, 4, 2)
+    # Corner k = side k-1 meets side k: ca + x da = cb + y db, x = cross(cb - ca, db) / cross(da, db).
+    ca, da = c[:, [3, 0, 1, 2]], dirs[:, [3, 0, 1, 2]]
+    cb, db = c, dirs
+    den = da[..., 0] * db[..., 1] - da[..., 1] * db[..., 0]
+    wv = cb - ca
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = (wv[..., 0] * db[..., 1] - wv[..., 1] * db[..., 0]) / den
+    new = ca + x[..., None] * da
+    moved = np.sqrt(((new - quads) ** 2).sum(-1)).max(1)
+    ok = (
+        enough
+        & (module >= 2.5)
+        & (side.min(1) >= 8)
+        & (np.abs(den).min(1) > 1e-3)
+        & np.isfinite(new).all((1, 2))
+        & (moved <= np.maximum(0.5 * module, 2.0))
+    )
+    return np.where(ok[:, None, None], new, quads), ok
 
 
 class MarkerDetector:
@@ -334,16 +371,9 @@ class MarkerDetector:
         "cornersubpix" result instead.
         """
         cells = self.dictionary.markerSize + 2
-        out = corners.copy()
-        failed = []
-        for m in range(len(corners)):
-            new = _edge_corners(img, corners[m], cells)
-            if new is None:
-                failed.append(m)
-            else:
-                out[m] = new
-        if failed:
-            out[failed] = self._refine(img, corners[failed])
+        out, ok = _edge_corners(img, corners, cells)
+        if not ok.all():
+            out[~ok] = self._refine(img, corners[~ok])
         return out
 
     def _refine(self, img: np.ndarray, corners: np.ndarray) -> np.ndarray:
