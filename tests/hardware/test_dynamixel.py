@@ -273,11 +273,11 @@ def test_lost_and_late_replies(sim_env):
     complete = sum(s.ok for s in samples)
     assert complete >= 25  # a fault needs 4 losses in a row (p = 0.3^4 per servo)
     assert all(set(s.positions) | {f.servo_id for f in s.faults} == {1, 2} for s in samples)
-    sim.faults.delay(100, servo_id=2)  # later than all attempts: reported as a timeout
+    sim.faults.delay(300, servo_id=2)  # later than all 4 attempts: reported as a timeout
     s = bus.sync_read_state([1, 2])
     assert [(f.servo_id, f.kind) for f in s.faults] == [(2, "timeout")] and 1 in s.positions
     sim.faults.clear()
-    time.sleep(0.3)  # the simulator works off the queued requests
+    time.sleep(0.6)  # the simulator works off the queued requests
     assert bus.sync_read_state([1, 2]).ok
 
 
