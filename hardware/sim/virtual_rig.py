@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from hardware.gimbal import fast_T_world_cam
 from hardware.rig import Rig
 from hardware.sim.scene import (
     Crane,
@@ -103,7 +104,7 @@ class TrueGimbal:
 
     def T_world_cam(self, t_ns: int) -> np.ndarray:
         pan, tilt = self.angles_rad(t_ns)
-        return self.model.T_world_cam(pan, tilt)
+        return fast_T_world_cam(self.model, pan, tilt)
 
     def motor_ticks(self, t_ns: int) -> tuple[float, float]:
         return float(self.pan_servo.motor_position_ticks(t_ns)), float(self.tilt_servo.motor_position_ticks(t_ns))
@@ -307,7 +308,7 @@ class VirtualRig:
             pan, tilt = tg.angles_rad(t_true_ns)
             self.truth.record_frame(FrameTruth(
                 camera=frame.camera, seq=frame.seq, t_true_ns=int(t_true_ns), t_stamp_ns=int(frame.t_exposure_ns),
-                T_world_cam=tg.model.T_world_cam(pan, tilt), pan_rad=pan, tilt_rad=tilt,
+                T_world_cam=fast_T_world_cam(tg.model, pan, tilt), pan_rad=pan, tilt_rad=tilt,
                 motor_ticks=tg.motor_ticks(t_true_ns), tip_world_m=self.crane.tip_world_m(state=st),
                 T_world_board=self.crane.T_world_board(state=st), slew_rad=st.slew_rad, boom_rad=st.boom_rad,
                 delivered=delivered,
