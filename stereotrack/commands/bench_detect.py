@@ -203,7 +203,7 @@ def run(args) -> int:
     print(f"render: median {res['render']['median_ms']:.2f} ms, p99 {res['render']['p99_ms']:.2f} ms, "
           f"CPU median {res['render']['cpu_median_ms']:.2f} ms per frame "
           f"(renderer set-up {res['renderer_init_s']:.2f} s)")
-    hdr = f"{'mode/refine':<28}{'median ms':>10}{'p99 ms':>9}{'CPU ms':>9}{'RMS px':>9}{'max px':>9}{'detected':>11}"
+    hdr = f"{'mode/refine':<32}{'median ms':>10}{'p99 ms':>9}{'CPU ms':>9}{'RMS px':>9}{'max px':>9}{'detected':>11}"
     for title, table in (("detection", res["modes"]), ("cornerSubPix window sweep (full frame)", res.get("sweep", {}))):
         if not table:
             continue
@@ -211,7 +211,7 @@ def run(args) -> int:
         print(hdr)
         for k, s in table.items():
             def f(v, fmt):
-                return format(v, fmt) if v is not None else "-"
-            print(f"{k:<28}{f(s['median_ms'], '10.2f')}{f(s['p99_ms'], '9.2f')}{f(s['cpu_median_ms'], '9.2f')}{f(s['rms_px'], '9.3f')}"
+                return format(v, fmt) if v is not None else format("-", ">" + fmt.split(".")[0])
+            print(f"{k:<32}{f(s['median_ms'], '10.2f')}{f(s['p99_ms'], '9.2f')}{f(s['cpu_median_ms'], '9.2f')}{f(s['rms_px'], '9.3f')}"
                   f"{f(s['max_px'], '9.3f')}{s['detected']:>11}")
     return 0
