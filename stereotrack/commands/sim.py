@@ -35,7 +35,7 @@ def register(sub, group) -> None:
     r = sim.add_parser("run", help="run the virtual rig with its scripted crane motion and report the cameras' rates",
                        description="Run the virtual rig (scripted crane motion of the YAML) for a while with both "
                        "gimbals FOLLOWING THE TIP OPEN-LOOP FROM SIMULATOR TRUTH (a simulator check, not the tracker), "
-                       "read every frame, detect the tip board, and report frame rates, drops, skipped slots, render "
+                       "read every frame, detect the tip board (in the region where the truth puts it), and report frame rates, drops, skipped slots, render "
                        "times and detection rate; saves the run's truth.")
     r.add_argument("--duration", type=float, default=10.0, help="seconds (default 10)")
     r.add_argument("--out", default=None, help="directory for the truth (default: none saved)")
@@ -229,13 +229,27 @@ def _run(args) -> int:
             board = vr.boards["tip_board"]
             dets = {c: MarkerDetector(board.dictionary) for c in vr.cameras}
 
+            _, corners_b = board.all_corners()
+            corners_b = corners_b.reshape(-1, 3)
+
             def reader(name, src):
+                cam = vr.true_cameras[name]
+                w, h = cam.image_size
                 while not stop.is_set():
                     f = src.read(timeout_s=0.2)
                     if f is None:
                         continue
                     counts[name]["frames"] += 1
-                    if board.tracked_id in set(int(i) for i in dets[name].detect(f.image).ids):
+                    # detect in the region where the truth puts the board (like the tracker's ROI)
+                    ft = vr.truth.frame(name, f.seq)
+                    roi = None
+                    if ft is not None:
+                        uv = cam.project_world(np.linalg.inv(ft.T_world_cam) @ ft.T_world_board, corners_b)
+                        if np.all(np.isfinite(uv)):
+                            x0, y0 = np.clip(uv.min(0) - 40, 0, [w - 1, h - 1]).astype(int)
+                            x1, y1 = np.clip(uv.max(0) + 40, 0, [w, h]).astype(int)
+                            roi = (int(x0), int(y0), int(max(1, x1 - x0)), int(max(1, y1 - y0)))
+                    if board.tracked_id in set(int(i) for i in dets[name].detect(f.image, roi=roi).ids):
                         counts[name]["detected"] += 1
 
             readers = [threading.Thread(target=reader, args=(n, s), daemon=True) for n, s in vr.cameras.items()]
