@@ -106,6 +106,14 @@ def _corner_strips(corners_px: np.ndarray) -> np.ndarray:
     return np.concatenate([c, c[:, :1]], axis=1)
 
 
+@dataclass(frozen=True)
+class _Truth:
+    frame: np.ndarray
+    t_ns: np.ndarray
+    tip_world_m: np.ndarray
+    error_mm: np.ndarray | None
+
+
 class _Batch:
     """Accumulates per-entity rows of one worker batch, then sends them as columns."""
 
@@ -327,6 +335,33 @@ class RerunPublisher:
         self.stats.published += 1
         return True
 
+    def publish_truth(self, frame_index, t_ns, truth_tip_world_m, tip_error_mm=None, *, timeout_s: float = 5.0) -> bool:
+        """Add the simulator's truth to the recording after a run (scoring, not estimation):
+        ``world/tip_truth`` and ``timeseries/tip_error_mm`` on the same two timelines.
+
+        Parameters
+        ----------
+        frame_index, t_ns : (N,) the results' frame numbers and capture times.
+        truth_tip_world_m : (N, 3) true tip positions [m].
+        tip_error_mm : (N,) |measured - truth| [mm], NaN where there was no measurement.
+
+        Queued behind the results (waits up to ``timeout_s`` for room); call before :meth:`close`.
+        """
+        if self._thread is None or self._closed:
+            return False
+        f = np.asarray(frame_index, dtype=np.int64).ravel()
+        t = np.asarray(t_ns, dtype=np.int64).ravel()
+        p = np.asarray(truth_tip_world_m, dtype=float).reshape(-1, 3)
+        if not len(f) == len(t) == len(p):
+            raise InputError(f"publish_truth: frame_index, t_ns and truth_tip_world_m differ in length "
+                             f"({len(f)}, {len(t)}, {len(p)})")
+        e = None if tip_error_mm is None else np.asarray(tip_error_mm, dtype=float).ravel()
+        try:
+            self._queue.put(_Truth(f, t, p, e), timeout=timeout_s)
+        except queue.Full:
+            return False
+        return True
+
     def publish_images(self, frames: dict, detections: dict | None = None, *, frame_index: int | None = None,
                        t_ns: int | None = None, roi_px: dict | None = None) -> bool:
         """Offer camera images (decimated: one call in ``image_every_n`` is kept).
@@ -490,8 +525,12 @@ class RerunPublisher:
                     items.append(it)
             t0 = time.perf_counter()
             try:
+                truths = [it for it in items if isinstance(it, _Truth)]
+                items = [it for it in items if not isinstance(it, _Truth)]
                 if items:
                     self._send_results(items)
+                for tr in truths:
+                    self._send_truth(tr)
                 self._send_images(final=stop)
                 self._send_offered_frames(final=stop)
             except Exception as exc:  # a rerun hiccup must not kill the stream
@@ -587,6 +626,15 @@ class RerunPublisher:
                     rec.log("world/boom", rr.LineStrips3D([np.stack([base, top, np.asarray(tip, float)])], colors=[[255, 220, 0]]))
         self.stats.sent += len(items)
         self.stats.batches += 1
+
+    def _send_truth(self, tr: _Truth) -> None:
+        b = _Batch()
+        for i in range(len(tr.frame)):
+            f, t = int(tr.frame[i]), int(tr.t_ns[i])
+            b.point("world/tip_truth", f, t, tr.tip_world_m[i])
+            if tr.error_mm is not None:
+                b.scalar("timeseries/tip_error_mm", f, t, tr.error_mm[i])
+        b.send(self._rec)
 
     def _send_offered_frames(self, final: bool) -> None:
         """Log offered frames that match a recent result by time; drop those too old to match."""

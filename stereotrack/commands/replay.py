@@ -41,10 +41,13 @@ def _replay(args) -> int:
     path = Path(args.recording)
     summary = summarize(path)  # also validates the file (exists, is an .rrd, rerun can load it)
     if args.dry_run:
-        if args.json:
-            print_json(summary)
-        else:
-            _print_summary(summary)
+        try:
+            if args.json:
+                print_json(summary)
+            else:
+                _print_summary(summary)
+        except BrokenPipeError:  # e.g. piped into `head`
+            pass
         return 0
     if args.serve:
         return _serve(path, summary, args)

@@ -439,3 +439,25 @@ finally:
     sent = int(out.split()[-1])
     s = summarize(path)
     assert s["frames"] == sent >= 50
+
+
+def test_truth_added_after_the_run(tmp_path):
+    path = tmp_path / "truth.rrd"
+    results = _results(30)
+    truth = np.random.default_rng(5).normal(size=(30, 3))
+    err = np.array([np.nan if r.tip_world_m is None else 1e3 * np.linalg.norm(r.tip_world_m - truth[i])
+                    for i, r in enumerate(results)])
+    with RerunPublisher(record_path=path) as pub:
+        pub.start(None)
+        for r in results:
+            pub.publish(r)
+        assert pub.publish_truth([r.frame_index for r in results], [r.t_ns for r in results], truth, err)
+        with pytest.raises(InputError, match="differ in length"):
+            pub.publish_truth([0], [0, 1], truth[:1])
+    rec = read_recording(path)
+    tt = rec["world/tip_truth"]
+    np.testing.assert_array_equal(tt.frame, np.arange(30))
+    np.testing.assert_array_equal(tt.values("positions").reshape(-1, 3), truth.astype(np.float32))
+    _, f, e = scalar_series(path, "timeseries/tip_error_mm")
+    np.testing.assert_array_equal(f, [r.frame_index for r in results if r.tip_world_m is not None])
+    np.testing.assert_allclose(e, err[~np.isnan(err)])
