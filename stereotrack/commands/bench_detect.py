@@ -80,6 +80,34 @@ def _stats(times_s, errs, cpu_s=None) -> dict:
     }
 
 
+def _scene_render_times(cam, renderer, rng, frames: int = 10) -> dict:
+    """Render time of a fuller scene: crane-tip board + length bar (4 patches) + the 3D cross (47 patches)."""
+    from vision.boards import CalibrationCross, LengthBar, MarkerBoard
+    from vision.render import board_items
+    from vision.transforms import exp_so3, invert_T, look_at, make_T
+
+    tip, bar, cross = MarkerBoard(), LengthBar(), CalibrationCross()
+    T_cam_world = invert_T(look_at([4.0, -5.0, 2.0], [0.0, 0.0, 0.8]))
+    R_up = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])  # board y down = world -z, facing -y
+    out = {}
+    for name, with_cross in (("tip+bar", False), ("tip+bar+cross", True)):
+        wall, cpu = [], []
+        for _ in range(frames + 1):
+            T_world_tip = make_T(exp_so3(rng.uniform(-0.2, 0.2, 3)) @ R_up, [-1.2, 0.5, 1.4])
+            T_world_bar = make_T(exp_so3(rng.uniform(-0.2, 0.2, 3)) @ R_up, [0.0, -0.8, 2.0])
+            items = board_items(tip, T_cam_world @ T_world_tip) + board_items(bar, T_cam_world @ T_world_bar)
+            if with_cross:
+                items += board_items(cross, T_cam_world)
+            ts, tc = time.perf_counter(), time.thread_time()
+            renderer.render(items, rng=rng)
+            wall.append(time.perf_counter() - ts)
+            cpu.append(time.thread_time() - tc)
+        w, c = np.array(wall[1:]) * 1e3, np.array(cpu[1:]) * 1e3
+        out[name] = {"patches": len(items), "median_ms": float(np.median(w)), "p99_ms": float(np.percentile(w, 99)),
+                     "cpu_median_ms": float(np.median(c))}
+    return out
+
+
 def run_bench(frames=40, roi_size=300, noise=2.0, blur=0.7, seed=1, all_refine=False, sweep=False, progress=None):
     """Run the benchmark; returns the result dict (see module docstring)."""
     from vision.boards import MarkerBoard
@@ -155,6 +183,7 @@ def run_bench(frames=40, roi_size=300, noise=2.0, blur=0.7, seed=1, all_refine=F
             out[k] = s
         return out
 
+    scene = _scene_render_times(cam, renderer, rng)
     rt = np.asarray(render_s) * 1e3
     result = {
         "frames": frames,
@@ -167,6 +196,7 @@ def run_bench(frames=40, roi_size=300, noise=2.0, blur=0.7, seed=1, all_refine=F
         "renderer_init_s": init_s,
         "render": {"median_ms": float(np.median(rt)), "p99_ms": float(np.percentile(rt, 99)),
                    "cpu_median_ms": float(np.median(render_cpu_s) * 1e3)},
+        "render_scene": scene,
         "modes": summarise(modes),
     }
     if sweep:
@@ -203,6 +233,9 @@ def run(args) -> int:
     print(f"render: median {res['render']['median_ms']:.2f} ms, p99 {res['render']['p99_ms']:.2f} ms, "
           f"CPU median {res['render']['cpu_median_ms']:.2f} ms per frame "
           f"(renderer set-up {res['renderer_init_s']:.2f} s)")
+    for name, sc in res["render_scene"].items():
+        print(f"render {name} ({sc['patches']} patches): median {sc['median_ms']:.2f} ms, p99 {sc['p99_ms']:.2f} ms, "
+              f"CPU median {sc['cpu_median_ms']:.2f} ms")
     hdr = f"{'mode/refine':<32}{'median ms':>10}{'p99 ms':>9}{'CPU ms':>9}{'RMS px':>9}{'max px':>9}{'detected':>11}"
     for title, table in (("detection", res["modes"]), ("cornerSubPix window sweep (full frame)", res.get("sweep", {}))):
         if not table:
