@@ -113,20 +113,46 @@ def sheet_svg(sheet: PrintSheet) -> str:
     return "\n".join(out)
 
 
-def sheets_from_targets(board, dpi: float = 300.0) -> list[tuple[str, np.ndarray]]:
-    """Printable PNG arrays of any board that only offers ``targets()`` (e.g. vision.calib_boards).
+def texture_rects(texture: np.ndarray, size_m: tuple[float, float]) -> np.ndarray:
+    """Black regions (value < 128) of a texture as rectangles [m] (K, 4): runs per row, rows with
+    identical runs merged. Exact when the texture's edges lie on texel edges."""
+    black = np.asarray(texture) < 128
+    rows, cols = black.shape
+    sx, sy = size_m[0] / cols, size_m[1] / rows
+    pad = np.zeros((rows, 1), bool)
+    diff = np.diff(np.hstack([pad, black, pad]).astype(np.int8), axis=1)
+    rects: list[list[float]] = []
+    open_runs: dict[tuple[int, int], int] = {}  # (c0, c1) -> first row
+    prev: set[tuple[int, int]] = set()
+    for r in range(rows + 1):
+        if r < rows:
+            starts = np.flatnonzero(diff[r] == 1)
+            ends = np.flatnonzero(diff[r] == -1)
+            runs = set(zip(starts.tolist(), ends.tolist(), strict=True))
+        else:
+            runs = set()
+        for run in prev - runs:
+            r0 = open_runs.pop(run)
+            rects.append([run[0] * sx, r0 * sy, run[1] * sx, r * sy])
+        for run in runs - prev:
+            open_runs[run] = r
+        prev = runs
+    return np.array(rects, float).reshape(-1, 4)
 
-    The textures are requested at the printer resolution and resized to the exact sheet size.
+
+def sheets_from_targets(board, name: str = "board", px_per_m: float = 10000.0) -> list[PrintSheet]:
+    """Printable sheets of any board that only offers ``targets()`` (e.g. vision.calib_boards).
+
+    Each flat patch becomes one sheet whose black rectangles are the texture's black texel runs,
+    requested at ``px_per_m`` (0.1 mm texels by default), so sizes are exact for boards whose
+    edges fall on texel edges (the calibration boards' do) and within half a texel otherwise.
     """
-    import cv2
-
+    targets = board.targets(px_per_m)
     out = []
-    for i, t in enumerate(board.targets(px_per_m=dpi / INCH_M)):
-        w, h = sheet_pixels(t.size_m, dpi)
-        tex = t.texture
-        if tex.shape != (h, w):
-            tex = cv2.resize(tex, (w, h), interpolation=cv2.INTER_NEAREST)
-        out.append((f"sheet{i}", tex))
+    for i, t in enumerate(targets):
+        nm = name if len(targets) == 1 else f"{name}-{i}"
+        w, h = t.size_m
+        out.append(PrintSheet(nm, (w, h), texture_rects(t.texture, t.size_m), f"{nm}: {w * 1e3:g} x {h * 1e3:g} mm."))
     return out
 
 

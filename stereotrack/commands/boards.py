@@ -36,7 +36,6 @@ def _write_png(path: Path, img, dpi: float) -> None:
 def run(args) -> int:
     from stereotrack.cli import print_json
     from vision.boards import (
-        INCH_M,
         board_by_name,
         sheet_pixels,
         sheet_png,
@@ -57,32 +56,24 @@ def run(args) -> int:
     written = []
     if hasattr(board, "print_sheets"):
         sheets = board.print_sheets()
-        for sheet in sheets:
-            suffix = sheet.name.removeprefix(f"{board.name}-")
-            path = out if len(sheets) == 1 else out.with_name(f"{out.stem}_{suffix}{out.suffix}")
-            if ext == ".svg":
-                try:
-                    path.write_text(sheet_svg(sheet))
-                except OSError as exc:
-                    raise InputError(f"--out {path}: cannot write ({exc.strerror})") from None
-                size_px = None
-            else:
-                img = sheet_png(sheet, args.dpi)
-                _write_png(path, img, args.dpi)
-                size_px = list(sheet_pixels(sheet.size_m, args.dpi))
-            written.append({"file": str(path), "sheet": sheet.name, "size_mm": [v * 1e3 for v in sheet.size_m], "size_px": size_px})
     elif hasattr(board, "targets"):
-        if ext == ".svg":
-            raise InputError(f"board {args.name!r} has no vector description; export it as .png")
-        pngs = sheets_from_targets(board, args.dpi)
-        for i, (name, img) in enumerate(pngs):
-            path = out if len(pngs) == 1 else out.with_name(f"{out.stem}_{name}{out.suffix}")
-            _write_png(path, img, args.dpi)
-            size_mm = [img.shape[1] / args.dpi * INCH_M * 1e3, img.shape[0] / args.dpi * INCH_M * 1e3]
-            written.append({"file": str(path), "sheet": name if len(pngs) > 1 else args.name, "size_mm": size_mm,
-                            "size_px": [img.shape[1], img.shape[0]], "index": i})
+        sheets = sheets_from_targets(board, name=args.name.replace(":", "_"))
     else:
         raise InputError(f"board {args.name!r} cannot be exported (no print_sheets() or targets())")
+    for sheet in sheets:
+        suffix = sheet.name.removeprefix(f"{getattr(board, 'name', '')}-")
+        path = out if len(sheets) == 1 else out.with_name(f"{out.stem}_{suffix}{out.suffix}")
+        if ext == ".svg":
+            try:
+                path.write_text(sheet_svg(sheet))
+            except OSError as exc:
+                raise InputError(f"--out {path}: cannot write ({exc.strerror})") from None
+            size_px = None
+        else:
+            img = sheet_png(sheet, args.dpi)
+            _write_png(path, img, args.dpi)
+            size_px = list(sheet_pixels(sheet.size_m, args.dpi))
+        written.append({"file": str(path), "sheet": sheet.name, "size_mm": [v * 1e3 for v in sheet.size_m], "size_px": size_px})
 
     result = {"board": args.name, "format": ext[1:], "dpi": args.dpi if ext == ".png" else None, "files": written}
     if args.json:

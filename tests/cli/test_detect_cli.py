@@ -126,6 +126,11 @@ def test_boards_export_png_and_svg(tmp_path, capsys):
 def test_boards_export_calibration_spec(tmp_path, capsys):
     code, res, _ = run_json(["boards", "export", "chessboard:9x6:0.025", "--out", str(tmp_path / "cb.png"), "--dpi", "100", "--json"], capsys)
     assert code == 0 and (tmp_path / "cb.png").exists()
+    code, res, _ = run_json(["boards", "export", "chessboard:9x6:0.025", "--out", str(tmp_path / "cb.svg"), "--json"], capsys)
+    svg = (tmp_path / "cb.svg").read_text()
+    # 10 x 7 squares, half of them black, each exactly 25 mm, plus a one-square margin.
+    assert code == 0 and 'width="300mm" height="225mm"' in svg
+    assert svg.count('width="25" height="25"/>') == 35
 
 
 def test_bench_detect_json(capsys):
