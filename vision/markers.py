@@ -331,30 +331,33 @@ class MarkerDetector:
         -------
         MarkerDetection, sorted by id.
         """
-        img = _gray(image)
+        full = _gray(image)
+        img = full
         x0 = y0 = 0
         if roi is not None:
             try:
                 x, y, w, h = (int(round(float(v))) for v in roi)
             except (TypeError, ValueError):
                 raise InputError(f"roi must be (x, y, w, h), got {roi!r}") from None
-            rows, cols = img.shape
+            rows, cols = full.shape
             x0, y0 = max(0, x), max(0, y)
             x1, y1 = min(cols, x + w), min(rows, y + h)
             if x1 - x0 < 8 or y1 - y0 < 8:
                 return MarkerDetection.empty()
-            img = img[y0:y1, x0:x1]
+            img = full[y0:y1, x0:x1]
         corners, ids, _ = self._detector.detectMarkers(np.ascontiguousarray(img))
         if ids is None or len(ids) == 0:
             return MarkerDetection.empty()
         ids = np.asarray(ids, dtype=int).ravel()
         c = np.asarray(corners, dtype=float).reshape(-1, 4, 2)
-        if self.refine == "subpix":
-            c = self._refine_edges(img, c)
-        elif self.refine == "cornersubpix":
-            c = self._refine(img, c)
         c[..., 0] += x0
         c[..., 1] += y0
+        # Refine on the full image: a marker near the ROI's edge sees the same pixels as in a
+        # full-frame search, so ROI and full-frame corners agree.
+        if self.refine == "subpix":
+            c = self._refine_edges(full, c)
+        elif self.refine == "cornersubpix":
+            c = self._refine(full, c)
         order = np.argsort(ids, kind="stable")
         return MarkerDetection(ids[order], c[order])
 
