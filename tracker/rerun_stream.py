@@ -149,8 +149,15 @@ class _Batch:
     def send(self, rec) -> None:
         import rerun as rr
 
+        cache: dict[tuple, list] = {}
+
         def idx(f, t):
-            return [rr.TimeColumn(FRAME_TIMELINE, sequence=f), rr.TimeColumn(CAPTURE_TIMELINE, duration=_ns_durations(t))]
+            # most entities have a row in every frame of the batch: build their index once
+            key = (tuple(f), tuple(t))
+            if key not in cache:
+                cache[key] = [rr.TimeColumn(FRAME_TIMELINE, sequence=np.asarray(f, np.int64)),
+                              rr.TimeColumn(CAPTURE_TIMELINE, duration=_ns_durations(t))]
+            return cache[key]
 
         for entity, (f, t, vals) in self.scalars.items():
             rec.send_columns(entity, indexes=idx(f, t), columns=rr.Scalars.columns(scalars=np.asarray(vals)))
