@@ -22,7 +22,15 @@ Conventions
 Anti-aliasing: each target keeps a cached ``cv2.pyrDown`` chain of its texture; the level used is
 the finest one with at most :data:`MAX_TEXELS_PER_PIXEL` texels per image pixel, sampled with
 bicubic interpolation (linear interpolation of a pyrDown level moves a step edge by up to 0.05
-texel; bicubic keeps it under 0.01 texel, measured in tests/vision/test_render.py).
+texel; bicubic keeps it under 0.01 texel, measured in tests/vision/test_render.py). Feature
+edges should fall on texel edges of the full-resolution texture (the boards' do).
+
+Blur, noise and cost: the optical blur (Gaussian) is applied only around the targets (the
+background is uniform), the sensor noise is a random window of a cached Gaussian bank (see
+:func:`_noise_bank`), and the background of a frame is a copy of a cached finished frame, so a
+1626x1236 frame with one board at 5 m costs ~4-7 ms of one core on this machine
+(``stereotrack bench detect`` prints it). Measured accuracy: X-corners found by cornerSubPix on
+noise-free renders lie 0.02-0.03 px RMS from ``project`` of the truth.
 """
 
 from __future__ import annotations
