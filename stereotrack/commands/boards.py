@@ -24,13 +24,29 @@ def register(sub, group) -> None:
     p.set_defaults(func=run)
 
 
-def _write_png(path: Path, img, dpi: float) -> None:
-    from PIL import Image
+def png_bytes(img, dpi: float) -> bytes:
+    """PNG of a grey image with its resolution stored (pHYs chunk, pixels per metre)."""
+    import struct
+    import zlib
 
+    import cv2
+
+    ok, buf = cv2.imencode(".png", img)
+    if not ok:
+        raise InputError("cannot encode the sheet as PNG")
+    data = buf.tobytes()
+    ppm = int(round(dpi / 0.0254))
+    body = b"pHYs" + struct.pack(">IIB", ppm, ppm, 1)
+    chunk = struct.pack(">I", 9) + body + struct.pack(">I", zlib.crc32(body) & 0xFFFFFFFF)
+    end_ihdr = 8 + 8 + 13 + 4  # signature, IHDR length+type, IHDR data, CRC
+    return data[:end_ihdr] + chunk + data[end_ihdr:]
+
+
+def _write_png(path: Path, img, dpi: float) -> None:
     try:
-        Image.fromarray(img).save(path, dpi=(dpi, dpi))
+        path.write_bytes(png_bytes(img, dpi))
     except OSError as exc:
-        raise InputError(f"--out {path}: cannot write ({exc})") from None
+        raise InputError(f"--out {path}: cannot write ({exc.strerror})") from None
 
 
 def run(args) -> int:
