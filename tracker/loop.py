@@ -24,6 +24,8 @@ from __future__ import annotations
 
 import logging
 import math
+import os
+import sys
 import threading
 import time
 from collections import deque
@@ -84,9 +86,17 @@ class TrackerConfig:
     search : raster-search with a gimbal that has not seen the board for ``search_after_s``
         while there is no 3D estimate to point it with.
     max_fit_rms_m : a board fit worse than this is not used as a measurement.
+    max_measure_rate_rad_s : frames exposed while a gimbal axis turns faster than this (search,
+        aiming, pull-in) give no tip measurement: at 0.35 rad/s the 4 ms exposure smears the
+        image by ~4 px and 1 ms of timing error is 2 mm at 5 m. None: no limit.
+    max_encoder_rtt_s : encoder reads slower than this (request -> reply) are dropped.
+    max_interp_gap_s : a frame whose exposure falls between encoder samples further apart than
+        this gets no pose (the axis may have accelerated in the gap): no measurement.
+    servo_nice : niceness of the servo thread (negative = higher priority; None: unchanged).
     motion_compensation : shift the camera poses by the filter's velocity times each frame's
         offset from the pair time, so the triangulation sees simultaneous exposures.
     keep_results : results kept in memory for scoring (oldest dropped).
+    gil_switch_interval_s : ``sys.setswitchinterval`` while running (None: leave it).
     """
 
     method: str = "midpoint"
@@ -113,8 +123,13 @@ class TrackerConfig:
     search: bool = True
     search_after_s: float = 1.0
     max_fit_rms_m: float = 0.01
+    max_measure_rate_rad_s: float | None = 0.35
+    max_encoder_rtt_s: float = 0.01
+    max_interp_gap_s: float = 0.03
+    servo_nice: int | None = None
     motion_compensation: bool = True
     keep_results: int = 200_000
+    gil_switch_interval_s: float | None = 0.0005
 
 
 # ============================================================================ small records
@@ -218,7 +233,8 @@ class Tracker:
         self._detector_factory = detector_factory
 
         self.gimbal_models = {g: FastGimbalModel(rig.gimbals[g]) for g in self.gimbal_names}
-        self.history = {g: EncoderHistory([g], capacity=4096, smoothing_window_ns=int(cfg.encoder_smoothing_s * 1e9))
+        self.history = {g: EncoderHistory([g], capacity=4096, smoothing_window_ns=int(cfg.encoder_smoothing_s * 1e9),
+                                          max_gap_ns=int(cfg.max_interp_gap_s * 1e9))
                         for g in self.gimbal_names}
         self.kalman = TipKalman(cfg.filter_model, max_accel_m_s2=cfg.max_accel_m_s2, meas_sigma_m=cfg.meas_sigma_m,
                                 gate_probability=cfg.gate_probability, max_bridge_s=cfg.max_bridge_s)
@@ -308,6 +324,11 @@ class Tracker:
             return self
         self._started = True
         cfg = self.config
+        if cfg.gil_switch_interval_s:
+            # the servo thread's sync read and the simulated bus hand the GIL back and forth per
+            # packet; Python's default 5 ms switch interval would stretch each read to ~10 ms
+            self._old_switch_interval = sys.getswitchinterval()
+            sys.setswitchinterval(cfg.gil_switch_interval_s)
         self._t_start_ns = self.clock()
         # "never seen" counts from the start: give the cameras a moment before searching
         self._last_seen_ns = {c: self._t_start_ns for c in self.camera_names}
@@ -334,6 +355,7 @@ class Tracker:
             except Exception as exc:  # a camera that does not open: the run degrades
                 log.error("camera %s did not start: %s", c, exc)
                 self._fault("camera_start_failures")
+        for c in self.sources:
             self._spawn(self._capture_main, f"capture-{c}", c)
         self._spawn(self._process_main, "process")
         return self
@@ -372,6 +394,8 @@ class Tracker:
             except Exception as exc:
                 log.error("torque off failed: %s", exc)
                 self._fault("torque_off_failed")
+        if getattr(self, "_old_switch_interval", None):
+            sys.setswitchinterval(self._old_switch_interval)
         self._t_stop_ns = self.clock()
 
     def __enter__(self) -> Tracker:
@@ -402,30 +426,46 @@ class Tracker:
 
     # ------------------------------------------------------------------ servo thread
     def _read_encoders(self) -> None:
+        """One sync read of every servo -> one EncoderSample per gimbal into its history.
+
+        A servo samples its position between our request and its reply; the sample time is the
+        midpoint (on real hardware the reply follows within the return delay; on a loaded
+        machine the simulated bus may answer late, and stamping the reply time would date the
+        position too late). Reads whose round trip exceeds ``max_encoder_rtt_s`` are too
+        uncertain in time to date a camera pose and are dropped (counted).
+        """
+        from hardware.gimbal import state_from_sample
+
         try:
-            states = self._gimbals.read()
+            sample = self.bus.sync_read_state(self._gimbals.ids)
         except Exception as exc:
             self._fault("servo_read_errors")
             log.debug("encoder read failed: %s", exc)
-            states = {}
-        angles, ticks = {}, {}
-        t_ns = None
-        for g, st in states.items():
-            if st.ok:
-                angles[g] = (st.pan_rad, st.tilt_rad)
-                ticks[self.rig.gimbals[g].pan.servo_id] = st.pan_ticks
-                ticks[self.rig.gimbals[g].tilt.servo_id] = st.tilt_ticks
-                t_ns = st.t_ns
-            else:
-                self._fault("servo_read_errors")
+            return
+        t_req = getattr(sample, "t_request_ns", None)
+        t_rep = getattr(sample, "t_reply_ns", None) or {}
         now = self.clock()
+        max_rtt_ns = int(self.config.max_encoder_rtt_s * 1e9)
         for g in self.gimbal_names:
-            if g in angles:
-                self.history[g].append(EncoderSample(t_ns=t_ns, angles_rad={g: angles[g]}, ticks=ticks))
+            model = self.rig.gimbals[g]
+            st = state_from_sample(g, model, sample)
+            ids = (model.pan.servo_id, model.tilt.servo_id)
+            if st.ok:
+                t_ns = int(st.t_ns)
+                if t_req is not None and all(i in t_rep for i in ids):
+                    t_mid = [(int(t_req) + int(t_rep[i])) // 2 for i in ids]
+                    t_ns = int(np.mean(t_mid))
+                    if max(t_rep[i] for i in ids) - int(t_req) > max_rtt_ns:
+                        self._fault("encoder_slow_reads")
+                        continue
+                ticks = {ids[0]: st.pan_ticks, ids[1]: st.tilt_ticks}
+                self.history[g].append(EncoderSample(t_ns=t_ns, angles_rad={g: (st.pan_rad, st.tilt_rad)}, ticks=ticks))
                 last = self._servo_last_ok_ns.get(g)
-                if last is not None and (t_ns - last) * 1e-9 > 0.05:
+                if last is not None and (t_ns - last) * 1e-9 > 0.25:
                     log.warning("gimbal %s: no encoder reading for %.2f s", g, (t_ns - last) * 1e-9)
                 self._servo_last_ok_ns[g] = t_ns
+            else:
+                self._fault("servo_read_errors")
             last = self._servo_last_ok_ns.get(g)
             if last is not None:
                 gap_s = (now - last) * 1e-9
@@ -434,6 +474,13 @@ class Tracker:
                         self.faults["servo_silent_s"] = round(gap_s, 3)
 
     def _servo_main(self) -> None:
+        if self.config.servo_nice is not None:
+            # the encoder timestamps date every camera pose: let this mostly-sleeping thread run
+            # on time on a loaded machine (needs CAP_SYS_NICE for negative values; else ignored)
+            try:
+                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), int(self.config.servo_nice))
+            except (OSError, AttributeError) as exc:
+                log.debug("servo thread priority not changed: %s", exc)
         period_ns = int(1e9 / self.config.servo_rate_hz)
         t_next = self.clock()
         self._servo_t0_ns = t_next
@@ -584,12 +631,17 @@ class Tracker:
 
         # camera poses at each frame's exposure time, from the encoders
         angles, T_world_cam = {}, {}
+        fast = False
         for c, j in jobs.items():
             g = self.gimbal_of[c]
             a = self.history[g].angles_at(j.t_exposure_ns)
             if a is not None:
                 angles[g] = a[g]
                 T_world_cam[c] = self.gimbal_models[g].T_world_cam(*a[g])
+                if cfg.max_measure_rate_rad_s:
+                    w = self.history[g].velocity_at(j.t_exposure_ns)
+                    if w is not None and max(abs(w[g][0]), abs(w[g][1])) > cfg.max_measure_rate_rad_s:
+                        fast = True
         t1 = self.clock()
         lat["pose"] = _ms(t0, t1)
         if len(T_world_cam) < 2:
@@ -623,7 +675,11 @@ class Tracker:
         t3 = self.clock()
         lat["fit"] = _ms(t2, t3)
 
-        # filter
+        # filter (a pose taken while a gimbal slews fast is smeared and timing-sensitive: the
+        # markers are still reported, but the tip does not enter the filter)
+        if fast and pose is not None:
+            self._fault("fast_gimbal_frames")
+            pose = None
         tip = None if pose is None else pose.tip_world_m
         with self._state_lock:
             out = self.kalman.step(t_pair, tip)
@@ -678,6 +734,8 @@ class Tracker:
             reproj_err_px=np.sqrt(np.mean(tri.reproj_err_px**2, axis=1)) if len(tri) else np.zeros(0),
             fit_rms_m=None if pose is None else pose.rms_m,
             gated=out.gated,
+            t_exposure_ns={c: j.t_exposure_ns for c, j in jobs.items()},
+            seq={c: j.seq for c, j in jobs.items()},
         )
         self._frame_index += 1
         t6 = self.clock()

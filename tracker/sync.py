@@ -145,6 +145,16 @@ class EncoderHistory:
         coef, *_ = np.linalg.lstsq(V, y, rcond=None)
         return coef[0].reshape(a.shape[1:])
 
+    def velocity_at(self, t_ns: int, half_window_ns: int = 8_000_000) -> dict[str, tuple[float, float]] | None:
+        """Joint angular velocities [rad/s] at ``t_ns``: central difference of the interpolated
+        angles over ±``half_window_ns`` (None where the angles are unknown)."""
+        a0 = self.angles_at(t_ns - half_window_ns)
+        a1 = self.angles_at(t_ns + half_window_ns)
+        if a0 is None or a1 is None:
+            return None
+        k = 1.0 / (2 * half_window_ns * 1e-9)
+        return {g: ((a1[g][0] - a0[g][0]) * k, (a1[g][1] - a0[g][1]) * k) for g in self.gimbals}
+
     def rate_hz(self, window_s: float = 1.0) -> float:
         """Sample rate over the newest ``window_s`` seconds of history [Hz] (0 if unknown)."""
         with self._lock:

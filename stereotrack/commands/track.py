@@ -1,0 +1,351 @@
+"""`stereotrack track`: the live tracker; `stereotrack bench track`: its throughput and latency.
+
+Argument parsing and reporting only; the loop is :class:`tracker.loop.Tracker`, the benchmark
+:mod:`tracker.bench`. On the virtual rig the command scores the run against the simulator's
+truth AFTER the loop has stopped (the loop itself never sees truth).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from vision.errors import InputError
+
+log = logging.getLogger(__name__)
+
+TRACK_HELP = """Track the crane tip with both gimbals and report it.
+
+Without options: the virtual rig with the crane's scripted motion (slewing +-60 deg at a boom
+angle), run for --duration seconds (default 20 on the virtual rig, until Ctrl-C on hardware).
+Until a calibrated rig file is given with --rig, the virtual rig runs with the rig file exported
+from the simulator's truth ("rig: simulator-truth" in the output).
+
+Ctrl-C (SIGINT) ends the run cleanly: the servos' torque is turned off, the recording is flushed
+and readable, the summary is printed, and the exit code is 0.
+
+--json prints one object: frames, stereo_rate_hz, latency_ms {p50, p99} (exposure -> published
+tip), dropped_frames, per-stage latency, fault counts, and on the virtual rig tip_error_mm
+{rms, max} against the truth at each pair's exposure time.
+"""
+
+
+def register(sub, group) -> None:
+    p = sub.add_parser("track", help="track the crane tip (virtual rig by default)", description=TRACK_HELP,
+                       formatter_class=__import__("argparse").RawDescriptionHelpFormatter)
+    p.add_argument("--rig", default=None, help="rig file (YAML); default on the virtual rig: its simulator-truth export")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--sim", action="store_true", help="run on the virtual rig (the default without --port)")
+    src.add_argument("--port", default=None, help="DYNAMIXEL bus device of real hardware, e.g. /dev/ttyUSB0")
+    p.add_argument("--camera", action="append", default=None, metavar="SRC",
+                   help="camera source for real hardware, twice (cam0 then cam1): device index, URL, video or glob")
+    p.add_argument("--record", default=None, metavar="PATH.rrd", help="write a rerun recording")
+    v = p.add_mutually_exclusive_group()
+    v.add_argument("--viewer", dest="viewer", action="store_true", default=False, help="spawn a rerun viewer")
+    v.add_argument("--no-viewer", dest="viewer", action="store_false", help="no viewer (default)")
+    p.add_argument("--serve", type=int, default=None, metavar="PORT", help="serve the rerun stream over gRPC on PORT")
+    p.add_argument("--duration", type=float, default=None, help="seconds to run (default: 20 on the virtual rig, until Ctrl-C on hardware)")
+    p.add_argument("--method", choices=("midpoint", "optimal"), default="midpoint", help="triangulation (default: midpoint, seed eq. 5-6)")
+    p.add_argument("--filter", choices=("cv", "ca"), default="cv", help="Kalman model: constant velocity or acceleration")
+    p.add_argument("--frame-rate", type=float, default=None, help="camera frame rate [Hz] (virtual rig default: its YAML, 30)")
+    p.add_argument("--motion", choices=("slew", "boom", "still", "protocol"), default=None,
+                   help="virtual rig crane motion (default: the YAML's, slewing +-60 deg)")
+    p.add_argument("--boom-deg", type=float, default=None, help="virtual rig: boom angle of the slewing motion [deg]")
+    p.add_argument("--no-roi", action="store_true", help="always detect on the full frame")
+    p.add_argument("--rig-yaml", default=None, help="virtual rig description (default: the shipped virtual_rig.yaml)")
+    p.add_argument("--save-truth", default=None, metavar="DIR", help="virtual rig: save the run's truth (npz + json)")
+    p.add_argument("--json", action="store_true", help="print one JSON object (and no status line)")
+    p.set_defaults(func=_track)
+
+    b = group("bench", "benchmarks")
+    q = b.add_parser("track", help="tracker throughput and per-stage latency on pre-rendered frames",
+                     description="Throughput and per-stage latency of the tracking loop on the virtual rig with "
+                     "pre-rendered 1626x1236 frames (rendering is not counted): ROI tracking and full-frame "
+                     "re-acquisition side by side.")
+    q.add_argument("--frames", type=int, default=300, help="stereo pairs processed per mode (default 300)")
+    q.add_argument("--clip", type=int, default=60, help="distinct pre-rendered pairs, replayed back and forth (default 60)")
+    q.add_argument("--workers", type=int, default=2, help="detection threads (default 2)")
+    q.add_argument("--method", choices=("midpoint", "optimal"), default="midpoint")
+    q.add_argument("--modes", default="roi,full", help="comma list of roi, full (default both)")
+    q.add_argument("--json", action="store_true")
+    q.set_defaults(func=_bench)
+
+
+# ============================================================================ track
+class _Status:
+    """The live status line on stderr (tip position, rate, latency, drops, lost cameras)."""
+
+    def __init__(self, enabled: bool):
+        self.enabled = enabled and sys.stderr is not None
+        self.t0 = time.monotonic()
+        self.n0 = 0
+        self.t_last = self.t0
+
+    def __call__(self, tr) -> None:
+        if not self.enabled:
+            return
+        now = time.monotonic()
+        n = tr._frame_index
+        rate = (n - self.n0) / max(1e-6, now - self.t_last)
+        self.n0, self.t_last = n, now
+        r = tr.latest
+        if r is None:
+            text = f"t={now - self.t0:5.1f}s  waiting for the first stereo pair..."
+        else:
+            p = r.tip_filtered_world_m if r.tip_filtered_world_m is not None else r.tip_world_m
+            tip = "tip=  (no estimate)      " if p is None else f"tip=({p[0]:+.3f},{p[1]:+.3f},{p[2]:+.3f}) m"
+            lost = [c for c, v in r.lost.items() if v]
+            drops = sum(v for k, v in r.dropped.items() if k != "stale_encoder")
+            text = (f"t={now - self.t0:5.1f}s  {tip}  {rate:5.1f} Hz  lat {r.latency_ms.get('total', float('nan')):5.1f} ms"
+                    f"  drops {drops}" + (f"  LOST {','.join(lost)}" if lost else ""))
+        sys.stderr.write("\r" + text.ljust(100)[:120])
+        sys.stderr.flush()
+
+    def end(self) -> None:
+        if self.enabled:
+            sys.stderr.write("\n")
+            sys.stderr.flush()
+
+
+def _crane_arm_from_yaml(cfg: dict):
+    """The crane's arm geometry as a data sheet would give it (the virtual rig's YAML crane section)."""
+    from tracker.estimation import CraneArm
+
+    c = cfg.get("crane") or {}
+    try:
+        return CraneArm(pivot_radius_m=float(c["pivot_radius_m"]), pivot_height_m=float(c["pivot_height_m"]),
+                        arm_angle_offset_rad=math.radians(float(c["arm_angle_offset_deg"])))
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
+def _summary(tr, stats, *, extra: dict) -> dict:
+    lat = stats.latency_ms
+    total = lat.get("total", {})
+    out = {
+        "frames": stats.frames,
+        "duration_s": round(stats.duration_s, 3),
+        "stereo_rate_hz": round(stats.stereo_rate_hz, 2),
+        "latency_ms": {"p50": total.get("p50"), "p99": total.get("p99"), "max": total.get("max")},
+        "latency_since_available_ms": {k: lat.get("since_available", {}).get(k) for k in ("p50", "p99", "max")},
+        "latency_stages_ms": {k: {"p50": v["p50"], "p99": v["p99"]} for k, v in lat.items()},
+        "dropped_frames": int(sum(v for k, v in stats.dropped.items() if k.endswith("_source") or k in tr.camera_names)),
+        "dropped": stats.dropped,
+        "encoder_rate_hz": round(stats.encoder_rate_hz, 1),
+        "faults": stats.faults,
+        "tip_measured_fraction": (sum(r.tip_world_m is not None for r in tr.results) / len(tr.results)) if tr.results else 0.0,
+    }
+    out.update(extra)
+    return out
+
+
+def _score_sim(tr, vr) -> dict:
+    """Scoring against the simulator's truth, after the run."""
+    errs, ferrs, slew_err = [], [], []
+    for r in tr.results:
+        truth = vr.truth_tip_world_m(r.t_ns)
+        if r.tip_world_m is not None:
+            errs.append(float(np.linalg.norm(r.tip_world_m - truth)))
+        if r.tip_filtered_world_m is not None:
+            ferrs.append(float(np.linalg.norm(r.tip_filtered_world_m - truth)))
+        if r.boom is not None and r.tip_world_m is not None:
+            st = vr.crane.state(r.t_ns)
+            slew_err.append(math.remainder(r.boom["slew_rad"] - st.slew_rad, 2 * math.pi))
+
+    def stat(a):
+        a = np.asarray(a) * 1e3
+        if not len(a):
+            return {"rms": None, "max": None, "p50": None, "n": 0}
+        return {"rms": float(np.sqrt(np.mean(a**2))), "max": float(a.max()), "p50": float(np.median(a)), "n": int(len(a))}
+
+    # did the target stay in view? the true tip projected through each camera's TRUE pose
+    in_view = {}
+    for cam, model in vr.true_cameras.items():
+        frames = vr.truth.frames(cam)
+        if not frames:
+            continue
+        ok = 0
+        for ft in frames:
+            from vision.transforms import invert_T
+
+            uv = model.project_world(invert_T(ft.T_world_cam), np.asarray(ft.tip_world_m)[None])
+            ok += bool(model.in_image(uv)[0])
+        in_view[cam] = ok / len(frames)
+    out = {"tip_error_mm": stat(errs), "tip_filtered_error_mm": stat(ferrs), "target_in_view_fraction": in_view}
+    if slew_err:
+        out["slew_error_deg"] = {"rms": float(np.degrees(np.sqrt(np.mean(np.square(slew_err))))),
+                                 "max": float(np.degrees(np.max(np.abs(slew_err))))}
+    return out
+
+
+def _track(args) -> int:
+    from stereotrack.cli import print_json
+    from tracker.loop import Tracker, TrackerConfig
+
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    real = args.port is not None
+    if real and not args.rig:
+        raise InputError("--port needs --rig FILE (the calibrated rig file of the hardware)")
+    if real and (not args.camera or len(args.camera) != 2):
+        raise InputError("--port needs two --camera SRC options (cam0, then cam1)")
+    if not real and args.camera:
+        raise InputError("--camera is for real hardware (with --port); the virtual rig renders its own cameras")
+    from hardware.rig import Rig
+
+    rig_file = Rig.load(args.rig) if args.rig else None
+    duration = args.duration if args.duration is not None else (None if real else 20.0)
+    status = _Status(not args.json)
+    vr = bus = pub = None
+    interrupted = False
+    extra: dict = {}
+    arm = None
+    try:
+        if real:
+            from hardware.cameras import open_source
+            from hardware.dynamixel import DynamixelBus
+
+            rig = rig_file
+            names = [rig.gimbals[g].camera for g in sorted(rig.gimbals)]
+            cameras = {n: open_source(s, name=n) for n, s in zip(names, args.camera, strict=True)}
+            bus = DynamixelBus(args.port, int(rig.bus.get("baudrate", 1_000_000)))
+            bus.open()
+            frame_rate = args.frame_rate or 30.0
+            extra["rig"] = rig.provenance or "rig file"
+        else:
+            from hardware.dynamixel import DynamixelBus
+            from hardware.sim.scene import motion_from_dict
+            from hardware.sim.virtual_rig import DEFAULT, VirtualRig
+
+            vr = VirtualRig.from_yaml(args.rig_yaml or DEFAULT, frame_rate_hz=args.frame_rate)
+            if rig_file is not None:
+                rig = rig_file
+                extra["rig"] = rig.provenance or str(args.rig)
+            else:
+                rig = vr.truth_rig()
+                extra["rig"] = "simulator-truth"
+            if not args.json:
+                print(f"rig: {extra['rig']}" + (" (the virtual rig's true parameters; no calibration yet)"
+                                                if extra["rig"] == "simulator-truth" else f" ({args.rig})"), file=sys.stderr)
+            vr.start(cameras=False, motion=False)
+            bus = DynamixelBus(vr.port, vr.bus_baudrate)
+            bus.open()
+            cameras = dict(vr.cameras)
+            frame_rate = vr.camera_settings.frame_rate_hz
+            arm = _crane_arm_from_yaml(vr.config)
+            motion_cfg = dict((vr.config.get("crane") or {}).get("motion") or {"kind": "slew"})
+            if args.motion:
+                motion_cfg["kind"] = args.motion
+            if args.boom_deg is not None:
+                motion_cfg["boom_deg"] = args.boom_deg
+            extra["motion"] = motion_cfg
+        if args.record or args.viewer or args.serve:
+            from tracker.rerun_stream import ImageTap, RerunPublisher
+
+            pub = RerunPublisher(spawn=args.viewer, record_path=args.record, serve=args.serve or False)
+            pub.start(rig, recording_name=f"stereotrack track ({extra['rig']})")
+            cameras = {k: ImageTap(s, pub) for k, s in cameras.items()}
+        cfg = TrackerConfig(method=args.method, filter_model=args.filter, frame_period_s=1.0 / frame_rate,
+                            use_roi=not args.no_roi, profile_velocity=int((vr.servo_profile if vr else {}).get("profile_velocity", 300)),
+                            profile_acceleration=int((vr.servo_profile if vr else {}).get("profile_acceleration", 80)))
+        tr = Tracker(rig, cameras, bus, config=cfg, sinks=[pub] if pub is not None else [], arm=arm)
+        tr.start()
+        if vr is not None:
+            vr.crane.set_motion(motion_from_dict(motion_cfg))
+        try:
+            tr.run(duration, status=status)
+        except KeyboardInterrupt:
+            interrupted = True
+        stats = tr.stats()
+    except KeyboardInterrupt:
+        interrupted = True
+        stats = None
+    finally:
+        status.end()
+        torque_off = None
+        if bus is not None:
+            try:
+                ids = [a.servo_id for g in rig.gimbals.values() for a in (g.pan, g.tilt)]
+                bus.set_torque(ids, False)
+                torque_off = True
+            except Exception as exc:  # report, keep shutting down
+                log.error("torque off failed: %s", exc)
+                torque_off = False
+            try:
+                bus.close()
+            except Exception as exc:
+                log.error("closing the bus: %s", exc)
+        if pub is not None:
+            try:
+                pub.close()
+            except Exception as exc:
+                log.error("closing the recording: %s", exc)
+        if vr is not None:
+            vr.stop()
+    if stats is None:
+        print("stereotrack: interrupted before the tracker started", file=sys.stderr)
+        return 0
+    extra.update(method=args.method, interrupted=interrupted, torque_off=torque_off,
+                 recording=str(Path(args.record)) if args.record else None)
+    if pub is not None:
+        extra["publisher"] = {"published": pub.stats.published, "dropped": pub.stats.dropped}
+    if vr is not None:
+        extra.update(_score_sim(tr, vr))
+        if args.save_truth:
+            vr.save_truth(args.save_truth)
+    out = _summary(tr, stats, extra=extra)
+    if args.json:
+        print_json(out)
+    else:
+        _print_report(out)
+    return 0
+
+
+def _fmt(v, nd=2):
+    return "n/a" if v is None else f"{v:.{nd}f}"
+
+
+def _print_report(out: dict) -> None:
+    lat = out["latency_ms"]
+    print(f"rig: {out.get('rig')}   method: {out.get('method')}   {'(interrupted)' if out.get('interrupted') else ''}")
+    print(f"frames {out['frames']} in {out['duration_s']:.1f} s: {out['stereo_rate_hz']:.1f} stereo frames/s, "
+          f"encoders {out['encoder_rate_hz']:.0f} Hz")
+    print(f"latency exposure->tip: p50 {_fmt(lat['p50'], 1)} ms, p99 {_fmt(lat['p99'], 1)} ms; dropped frames {out['dropped_frames']}")
+    if "tip_error_mm" in out:
+        e, f = out["tip_error_mm"], out["tip_filtered_error_mm"]
+        print(f"tip error vs truth: measured rms {_fmt(e['rms'])} mm, max {_fmt(e['max'])} mm (n={e['n']}); "
+              f"filtered rms {_fmt(f['rms'])} mm")
+        print(f"target in view (truth): {', '.join(f'{k} {v * 100:.1f} %' for k, v in out['target_in_view_fraction'].items())}")
+    faults = {k: v for k, v in out["faults"].items() if v}
+    if faults:
+        print(f"faults: {faults}")
+    if out.get("recording"):
+        print(f"recording: {out['recording']}")
+
+
+# ============================================================================ bench
+def _bench(args) -> int:
+    from stereotrack.cli import print_json
+    from tracker.bench import run_bench
+
+    modes = [m.strip() for m in args.modes.split(",") if m.strip()]
+    bad = set(modes) - {"roi", "full"}
+    if bad or not modes:
+        raise InputError(f"--modes: expected a comma list of roi, full; got {args.modes!r}")
+    if args.frames < 10:
+        raise InputError(f"--frames must be >= 10, got {args.frames}")
+    res = run_bench(n_pairs=args.frames, clip=args.clip, workers=args.workers, method=args.method, modes=modes,
+                    progress=not args.json)
+    if args.json:
+        print_json(res)
+    else:
+        for m, r in res["modes"].items():
+            lat = r["latency_ms"]
+            print(f"{m:5s}: {r['stereo_rate_hz']:6.1f} stereo frames/s, latency p50 {lat['p50']:.1f} ms, p99 {lat['p99']:.1f} ms "
+                  f"({r['frames']} pairs, {r['tip_fraction'] * 100:.0f} % with a tip)")
+            print("       stages p50/p99 ms: " + ", ".join(f"{k} {v['p50']:.2f}/{v['p99']:.2f}" for k, v in r["stages_ms"].items()))
+    return 0

@@ -1,0 +1,195 @@
+"""`stereotrack bench track`: throughput and per-stage latency of the tracking loop on the virtual
+rig with PRE-RENDERED frames, so that rendering (the simulator's cost, not the tracker's) is not
+counted.
+
+Set-up (simulator truth is used here only to stage the scene, as a test would):
+
+1. the virtual rig's servos run on their pty; the gimbals are driven once to look at the crane
+   tip and held there (the servo thread of the loop keeps reading the real encoders over the
+   DYNAMIXEL protocol at its normal rate, so its cost is in the measurement);
+2. ``clip`` stereo pairs of the slewing crane are rendered at 1626x1236 from the cameras' true
+   poses (scene time step chosen so the replay at ~100 Hz looks like the real slew speed);
+3. a replay driver feeds both cameras' frames with one common, fresh timestamp, keeping at most
+   ``depth`` pairs in flight (the loop is pipelined: detection of the next pair overlaps the
+   estimation of the current one), back and forth through the clip;
+4. the loop runs as in ``stereotrack track`` but without control (the images are fixed), once
+   with ROI tracking and once forced to full-frame detection (re-acquisition cost).
+
+Latency here is "frame available -> tip published" (exposure time = availability time in a
+replay). The simulated servos and the pty share the 2 cores with the loop: a pessimistic setup.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from dataclasses import dataclass, field
+
+from hardware.cameras import Frame
+
+
+@dataclass
+class _Stats:
+    delivered: int = 0
+    dropped: int = 0
+    stopped: bool = False
+
+
+@dataclass
+class ReplaySource:
+    """A FrameSource fed by the replay driver (bounded queue, drop oldest)."""
+
+    name: str
+    queue_size: int = 2
+    _q: list = field(default_factory=list)
+    _cv: threading.Condition = field(default_factory=threading.Condition)
+    _stats: _Stats = field(default_factory=_Stats)
+
+    def start(self):
+        return self
+
+    def stop(self, timeout_s: float = 0.0) -> None:
+        self._stats.stopped = True
+        with self._cv:
+            self._cv.notify_all()
+
+    def push(self, frame: Frame) -> None:
+        with self._cv:
+            self._q.append(frame)
+            while len(self._q) > self.queue_size:
+                self._q.pop(0)
+                self._stats.dropped += 1
+            self._cv.notify()
+
+    def read(self, timeout_s: float = 1.0):
+        with self._cv:
+            if not self._q and not self._stats.stopped:
+                self._cv.wait(timeout_s)
+            if not self._q:
+                return None
+            self._stats.delivered += 1
+            return self._q.pop(0)
+
+    @property
+    def stopped(self) -> bool:
+        return self._stats.stopped
+
+    @property
+    def stats(self) -> _Stats:
+        return self._stats
+
+
+def run_bench(*, n_pairs: int = 300, clip: int = 60, workers: int = 2, method: str = "midpoint",
+              modes=("roi", "full"), depth: int = 2, scene_dt_s: float = 1.0 / 100.0, progress: bool = True,
+              rig_yaml=None) -> dict:
+    """Run the benchmark; returns the JSON-able result (see ``stereotrack bench track``)."""
+    from tqdm import tqdm
+
+    from hardware.dynamixel import DynamixelBus
+    from hardware.gimbal import GimbalPair, aim_angles
+    from hardware.sim.scene import motion_from_dict
+    from hardware.sim.virtual_rig import DEFAULT, VirtualRig
+    from tracker.loop import Tracker, TrackerConfig
+
+    vr = VirtualRig.from_yaml(rig_yaml or DEFAULT)
+    vr.start(cameras=False, motion=False)
+    out: dict = {"image_size": list(next(iter(vr.true_cameras.values())).image_size), "workers": workers,
+                 "method": method, "clip_pairs": clip, "rig": "simulator-truth", "modes": {}}
+    bus = DynamixelBus(vr.port, vr.bus_baudrate)
+    bus.open()
+    try:
+        truth = vr.truth_rig()
+        t0 = time.monotonic_ns() + 10**9
+        motion = motion_from_dict({**((vr.config.get("crane") or {}).get("motion") or {}), "kind": "slew"})
+        vr.crane.set_motion(motion, t0_ns=t0)
+        tip_mid = vr.truth_tip_world_m(t0 + int(clip / 2 * scene_dt_s * 1e9))
+        pair = GimbalPair(bus, truth.gimbals)
+        bus.configure_extended_position(pair.ids, **{k: v for k, v in vr.servo_profile.items()})
+        aims = {g: aim_angles(m, tip_mid) for g, m in truth.gimbals.items()}
+        pair.command(aims)
+        # wait until the axes have arrived and stopped
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline:
+            st = pair.read()
+            if all(st[g].ok and max(abs(st[g].pan_rad - aims[g][0]), abs(st[g].tilt_rad - aims[g][1])) < 1e-3
+                   and abs(st[g].pan_velocity_rad_s) < 1e-3 and abs(st[g].tilt_velocity_rad_s) < 1e-3 for g in aims):
+                break
+            time.sleep(0.05)
+        time.sleep(0.3)
+        # render the clip from the cameras' true (now static) poses
+        images = {c: [] for c in vr.cameras}
+        poses = {c: vr.sim_camera_pose(c) for c in vr.cameras}
+        it = tqdm(range(clip), desc="pre-rendering", disable=not progress)
+        t_render = time.perf_counter()
+        for k in it:
+            t = t0 + int(k * scene_dt_s * 1e9)
+            for c, src in vr.cameras.items():
+                images[c].append(src.render_at(t, T_world_cam=poses[c])[0])
+        out["render_s"] = round(time.perf_counter() - t_render, 2)
+        cams = sorted(vr.cameras)
+
+        for mode in modes:
+            sources = {c: ReplaySource(c) for c in cams}
+            cfg = TrackerConfig(method=method, control=False, configure_servos=False, torque_off_on_stop=False,
+                                use_roi=(mode == "roi"), detect_workers=workers, frame_period_s=0.01,
+                                capture_queue=depth + 1)
+            tr = Tracker(truth, sources, bus, config=cfg)
+            tr.start()
+            time.sleep(0.3)  # encoder history fills
+            t_start = time.perf_counter()
+            bar = tqdm(total=n_pairs, desc=f"bench {mode}", disable=not progress)
+            for k in range(n_pairs):
+                # keep at most `depth` pairs in flight
+                wait_until = time.monotonic() + 2.0
+                while tr._frame_index < k - depth and time.monotonic() < wait_until:
+                    time.sleep(0.0002)
+                period = 2 * (clip - 1)
+                j = k % period
+                idx = j if j < clip else period - j  # back and forth through the clip
+                t = time.monotonic_ns()
+                for c in cams:
+                    sources[c].push(Frame(c, k, t, images[c][idx]))
+                bar.update(1)
+            wait_until = time.monotonic() + 5.0
+            while tr._frame_index < n_pairs - 1 and time.monotonic() < wait_until:
+                time.sleep(0.005)
+            elapsed = time.perf_counter() - t_start
+            bar.close()
+            tr.stop()
+            st = tr.stats()
+            lat = st.latency_ms
+            stages = {k: {"p50": v["p50"], "p99": v["p99"]} for k, v in lat.items()
+                      if k not in ("total", "since_available")}
+            res = list(tr.results)
+            out["modes"][mode] = {
+                "frames": st.frames,
+                "stereo_rate_hz": st.stereo_rate_hz,
+                "wall_rate_hz": st.frames / elapsed if elapsed > 0 else 0.0,
+                "latency_ms": {k: lat.get("since_available", {}).get(k) for k in ("p50", "p99", "max")},
+                "stages_ms": stages,
+                "encoder_rate_hz": st.encoder_rate_hz,
+                "dropped": st.dropped,
+                "tip_fraction": (sum(r.tip_world_m is not None for r in res) / len(res)) if res else 0.0,
+                "roi_fraction": (sum(all(v is not None for v in r.roi_px.values()) for r in res) / len(res)) if res else 0.0,
+                "faults": {k: v for k, v in st.faults.items() if k in ("reacquisitions", "gated", "lost_frames", "stale_encoder")},
+            }
+        # headline numbers: ROI tracking (the normal mode) overall, full-frame as re-acquisition
+        if "roi" in out["modes"]:
+            out["stereo_rate_hz"] = out["modes"]["roi"]["stereo_rate_hz"]
+            out["latency_ms"] = out["modes"]["roi"]["latency_ms"]
+        if "full" in out["modes"]:
+            out["reacquisition_latency_ms"] = out["modes"]["full"]["latency_ms"]
+        out["cpu_count"] = os.cpu_count()
+        try:
+            out["load_average_1min"] = os.getloadavg()[0]
+        except OSError:  # pragma: no cover
+            pass
+    finally:
+        try:
+            bus.set_torque([a.servo_id for g in vr.truth_rig().gimbals.values() for a in (g.pan, g.tilt)], False)
+        except Exception:  # pragma: no cover - best effort
+            pass
+        bus.close()
+        vr.stop()
+    return out
