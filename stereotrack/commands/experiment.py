@@ -1,0 +1,101 @@
+"""`stereotrack experiment length-bar|crane-circles`: seed 002's Tables 1-3 on the virtual rig,
+tracked live by the real loop (tracker/experiments.py), analysed from the run's recording."""
+
+from __future__ import annotations
+
+import sys
+
+from vision.errors import InputError
+
+
+def register(sub, group) -> None:
+    g = group("experiment", "seed 002's experiments on the virtual rig (length bar: Table 1; crane circles: Tables 2-3)")
+
+    def common(p, out_default):
+        p.add_argument("--rig", metavar="FILE", help="rig file for the tracker (default: the cached calibrated rig "
+                       "~/.cache/stereotrack/virtual_rig.calibrated.yaml or $STEREOTRACK_CALIBRATED_RIG if it exists, "
+                       "else the simulator-truth rig, said so in rig_provenance)")
+        p.add_argument("--virtual-rig", metavar="YAML", help="virtual rig YAML (default: the shipped one)")
+        p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                       help="override a virtual-rig YAML value, e.g. servo_defaults.backlash_deg=0 or "
+                       "camera_defaults.noise_sigma_dn=0 (error budget: switch one imperfection off); repeatable")
+        p.add_argument("--method", choices=("midpoint", "optimal"), default=None, help="triangulation method of the loop")
+        p.add_argument("--out", default=out_default, metavar="DIR", help=f"output directory (default {out_default})")
+        p.add_argument("--json", action="store_true", help="print one JSON object {\"rows\": [...], ...} on stdout")
+
+    p = g.add_parser("length-bar", help="seed Table 1: the 1124.56 mm bar at observation angles, horizontal and vertical",
+                     description="Place the length bar at each observation angle around the midpoint between the gimbals "
+                     "(horizontal and vertical), aim the gimbals at it, track it live for N frames and report the "
+                     "measured length between the end-marker centres and its deviation from the reference.")
+    p.add_argument("--angles", default="-80:80:16", help="observation angles [deg]: START:STOP:STEP or a list (default -80:80:16)")
+    p.add_argument("--orientations", default="horizontal,vertical", help="horizontal and/or vertical (default both)")
+    p.add_argument("--frames", type=int, default=30, help="frames with both end markers per position (default 30)")
+    p.add_argument("--timeout", type=float, default=None, help="give up on a position after S seconds")
+    common(p, "experiments/length-bar")
+    p.set_defaults(func=_length_bar)
+
+    p = g.add_parser("crane-circles", help="seed Tables 2-3: constant slewing +-60 deg at 16 boom angles, circle errors",
+                     description="The crane slews over +-AMPLITUDE at constant speed at each boom angle (lifting between "
+                     "sweeps), tracked live; each sweep is fitted with a circle and scored with seed 002's geometric "
+                     "errors against the crane's true reference circle. Real time: 16 x (sweep + lift) ~ 6 min.")
+    p.add_argument("--boom-angles", default=",".join(f"{b:g}" for b in _TABLE2),
+                   help="boom angles [deg] (default: seed Table 2's 16 angles 47.25..121.2)")
+    p.add_argument("--points", type=int, default=350, help="points per trajectory used in the fit (default 350)")
+    p.add_argument("--sweep-s", type=float, default=20.0, help="duration of one sweep [s] (seed: ~20)")
+    p.add_argument("--lift-s", type=float, default=3.0, help="boom lift between sweeps [s]")
+    p.add_argument("--amplitude-deg", type=float, default=60.0, help="slewing amplitude [deg] (seed: 60)")
+    common(p, "experiments/crane-circles")
+    p.set_defaults(func=_crane)
+
+
+_TABLE2 = (47.25, 52.25, 57.0, 62.0, 67.42, 72.0, 77.0, 82.2, 86.8, 91.9, 96.7, 101.9, 106.9, 111.6, 116.2, 121.2)
+
+
+def _tracker_config(args) -> dict:
+    return {"method": args.method} if args.method else {}
+
+
+def _length_bar(args) -> int:
+    from stereotrack.cli import print_json
+    from tracker import experiments as ex
+
+    angles = ex.parse_range(args.angles)
+    if not angles:
+        raise InputError("--angles: no angle given")
+    oris = [o.strip() for o in args.orientations.split(",") if o.strip()]
+    res = ex.length_bar_experiment(angles_deg=angles, orientations=oris, frames=args.frames, rig_path=args.rig,
+                                   out_dir=args.out, vr_yaml=args.virtual_rig, overrides=ex.parse_overrides(args.set),
+                                   timeout_s=args.timeout, progress=not args.json and sys.stderr.isatty(),
+                                   tracker_config=_tracker_config(args))
+    if args.json:
+        print_json(res.to_json())
+        return 0
+    from tracker import analysis as an
+
+    print(f"rig: {res.summary['note']}")
+    print(an.markdown_table(res.rows, ex.LB_TABLE))
+    s = res.summary
+    print(f"max |deviation| {an._fmt(s['max_abs_deviation_mm'], 2)} mm (target {s['target_abs_deviation_mm']} mm: "
+          f"{'met' if s['target_met'] else 'NOT met'}); {s['elapsed_s']:.0f} s; tables in {args.out}")
+    return 0
+
+
+def _crane(args) -> int:
+    from stereotrack.cli import print_json
+    from tracker import analysis as an
+    from tracker import experiments as ex
+
+    booms = ex.parse_range(args.boom_angles)
+    res = ex.crane_circles_experiment(boom_angles_deg=booms, points=args.points, sweep_s=args.sweep_s, lift_s=args.lift_s,
+                                      amplitude_deg=args.amplitude_deg, rig_path=args.rig, out_dir=args.out,
+                                      vr_yaml=args.virtual_rig, overrides=ex.parse_overrides(args.set),
+                                      progress=not args.json and sys.stderr.isatty(), tracker_config=_tracker_config(args))
+    if args.json:
+        print_json(res.to_json())
+        return 0
+    print(f"rig: {res.summary['note']}")
+    print(an.markdown_table(res.rows, ex.CRANE_TABLE))
+    s = res.summary
+    print("worst: " + ", ".join(f"{k} {an._fmt(v, 3)} ({'met' if s['target_met'][k] else 'NOT met'})"
+                                for k, v in s["worst"].items()) + f"; {s['elapsed_s']:.0f} s; tables in {args.out}")
+    return 0

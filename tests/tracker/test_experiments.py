@@ -1,0 +1,117 @@
+"""The seed's experiments on the virtual rig, in reduced form (CI), and their helpers.
+
+The reduced runs use the real loop on the real virtual rig (rendered frames, simulated servos on
+a pty); they check the machinery end to end (positions, segments, the recording, the tables)
+and that what was measured is accurate against the simulator's truth. The full forms are the
+documented commands (README / the lead's report); they take minutes of real time.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+
+import numpy as np
+import pytest
+
+from tracker import analysis as an
+from tracker import experiments as ex
+from vision.errors import InputError
+
+
+def test_parse_range_and_overrides():
+    assert ex.parse_range("-80:80:16") == [float(a) for a in range(-80, 81, 16)]
+    assert ex.parse_range("47.25,52.25") == [47.25, 52.25]
+    with pytest.raises(InputError):
+        ex.parse_range("0:10:0")
+    with pytest.raises(InputError):
+        ex.parse_range("a,b")
+    cfg = {"servo_defaults": {"backlash_deg": 0.03}, "camera_defaults": {"noise_sigma_dn": 2.5}}
+    out = ex.apply_overrides(cfg, ex.parse_overrides(["servo_defaults.backlash_deg=0", "camera_defaults.noise_sigma_dn=0.5"]))
+    assert out["servo_defaults"]["backlash_deg"] == 0 and out["camera_defaults"]["noise_sigma_dn"] == 0.5
+    assert cfg["servo_defaults"]["backlash_deg"] == 0.03  # a copy
+    with pytest.raises(InputError, match="KEY=VALUE"):
+        ex.parse_overrides(["nonsense"])
+    with pytest.raises(InputError, match="not a mapping"):
+        ex.apply_overrides(cfg, {"servo_defaults.backlash_deg.x": 1})
+
+
+def test_reference_circle_is_the_true_tip_path():
+    vr = ex.make_virtual_rig()
+    b = math.radians(67.42)
+    ref = ex.reference_circle(vr, b)
+    from hardware.sim.scene import CraneState
+
+    for slew in np.radians([-60, -10, 25, 60]):
+        p = vr.crane.tip_world_m(state=CraneState(float(slew), b))
+        e = an.point_errors(p[None], ref)
+        assert abs(e["radial_mm"][0]) < 1e-9 and abs(e["axial_mm"][0]) < 1e-9
+    # Table 2's reference radius at this boom angle (the crane is fitted to it within 1.7 mm)
+    assert ref.radius_m * 1e3 == pytest.approx(an.SEED_TABLE23[67.42][0], abs=2.0)
+
+
+def test_length_bar_board_model_tracks_the_middle_marker():
+    from vision.boards import LengthBar
+
+    bar = LengthBar()
+    bm = ex.length_bar_board_model(bar)
+    assert bm.tracked_id == bar.middle_id
+    c = {int(i): bm.corners_board_m[k].mean(axis=0) for k, i in enumerate(bm.ids)}
+    a, b = bar.end_ids
+    assert np.linalg.norm(c[a] - c[b]) == pytest.approx(bar.length_m, abs=1e-12)
+    np.testing.assert_allclose(bm.tip_point_m, c[bar.middle_id], atol=1e-12)
+
+
+def test_length_bar_reduced(tmp_path):
+    """Two positions, a few frames each, tracked live; measured with the simulator-truth rig
+    the bar must be within the 2 mm target wherever it was measured."""
+    res = ex.length_bar_experiment(angles_deg=[-48.0, 32.0], orientations=["horizontal"], frames=4, out_dir=tmp_path,
+                                   overrides={"camera_defaults.frame_rate_hz": 15.0}, timeout_s=15.0)
+    assert [(r["angle_deg"], r["orientation"]) for r in res.rows] == [(-48.0, "horizontal"), (32.0, "horizontal")]
+    assert res.summary["rig_provenance"] in ("simulator-truth",) or ex.CALIBRATED_RIG.is_file()
+    measured = [r for r in res.rows if r["n"] > 0]
+    assert measured, f"no position measured: {res.summary['tracking']}"
+    for r in measured:
+        assert abs(r["deviation_mm"]) <= 2.0, r
+        assert r["measured_mm"] == pytest.approx(an.BAR_LENGTH_M * 1e3 + r["deviation_mm"], abs=1e-9)
+    with open(res.files["csv"]) as fh:
+        rows = list(csv.DictReader(fh))
+    assert [float(r["angle_deg"]) for r in rows] == [-48.0, 32.0]
+    assert "seed_deviation_mm" in rows[0]
+    js = json.loads((tmp_path / "length_bar.json").read_text())
+    assert js["rows"][0]["seed_deviation_mm"] == -12.3
+    # the recording analyses to the same table (analyze reads what the experiment wrote)
+    again = an.analyze_recording(res.files["recording"])
+    by = {r["segment"]: r for r in again["length_bar"]["rows"]}
+    for k, r in enumerate(res.rows):
+        if r["n"]:
+            assert by[k]["measured_mm"] == r["measured_mm"]
+
+
+def test_crane_circles_reduced(tmp_path):
+    """One boom angle, a short +-30 deg sweep, at 15 frames/s: the trajectory is found by its
+    logged segment, scored against the true circle, and the tip agrees with truth."""
+    res = ex.crane_circles_experiment(boom_angles_deg=[72.0], sweep_s=5.0, lift_s=1.0, amplitude_deg=30.0, points=350,
+                                      out_dir=tmp_path, overrides={"camera_defaults.frame_rate_hz": 15.0})
+    (row,) = res.rows
+    assert row["boom_angle_deg"] == 72.0
+    assert row["reference_radius_mm"] == pytest.approx(an.SEED_TABLE23[72.0][0], abs=2.0)
+    st = res.summary["tracker_stats"]
+    assert row["n_points"] >= 5, f"trajectory too short: {res.summary['tracking']} {st}"
+    # the tip against truth at every measured point; the circle errors follow from it
+    assert row["tip_rms_error_mm"] < 10.0
+    assert abs(row["actual_radius_mm"] - row["reference_radius_mm"]) < 3 * row["tip_rms_error_mm"] + 1.0
+    assert row["circle_position_error_mm"] >= 0 and row["parallelism_mm"] >= row["flatness_mm"] - 1e-6
+    md = (tmp_path / "crane_circles.md").read_text()
+    assert "Seed 002" in md and "72.00" in md
+    assert (tmp_path / "report" / "trajectories.png").is_file()
+
+
+def test_experiment_cli_bad_input(capsys):
+    from stereotrack.cli import main
+
+    assert main(["experiment", "length-bar", "--orientations", "diagonal", "--json"]) == 2
+    assert "orientation" in capsys.readouterr().err
+    assert main(["experiment", "crane-circles", "--boom-angles", "10", "--json"]) == 2
+    assert "outside" in capsys.readouterr().err
