@@ -171,6 +171,68 @@ class BundleResult:
     inlier: np.ndarray  # (N,) bool
 
 
+@dataclass
+class _LMResult:
+    x: np.ndarray
+    fun: np.ndarray
+    jac: sp.csr_matrix
+    nfev: int
+
+
+def levenberg_marquardt(fun, jac, x0: np.ndarray, *, f_scale: float = 1.0, robust: bool = True,
+                        max_iter: int = 100, tol: float = 1e-10) -> _LMResult:
+    """Levenberg-Marquardt on the normal equations with a sparse Jacobian and a soft-L1 loss (IRLS).
+
+    The bundles here have few parameters (hundreds) and many residuals, so ``JᵀWJ`` is small and
+    dense: solving it directly beats an iterative trust-region solver on the tall sparse ``J``.
+    Soft-L1: ρ(z) = 2(√(1+z) − 1), z = (r/f)², weights ρ'(z) = 1/√(1+z) (as SciPy's ``soft_l1``).
+    """
+    def cost_of(r):
+        if not robust:
+            return 0.5 * float(r @ r)
+        z = (r / f_scale) ** 2
+        return float(np.sum(2 * (np.sqrt(1 + z) - 1)) * f_scale**2 * 0.5)
+
+    x = np.asarray(x0, float).copy()
+    r = fun(x)
+    cost = cost_of(r)
+    lam = 1e-4
+    nfev = 1
+    J = jac(x)
+    for _ in range(max_iter):
+        w = 1 / np.sqrt(1 + (r / f_scale) ** 2) if robust else np.ones_like(r)
+        JtW = J.T.multiply(w).tocsr() if sp.issparse(J) else J.T * w
+        A = JtW @ J
+        A = A.toarray() if sp.issparse(A) else np.asarray(A)
+        g = JtW @ r
+        d = np.diag(A).copy()
+        d[d <= 0] = 1e-12
+        improved = False
+        for _ in range(12):
+            try:
+                dx = -np.linalg.solve(A + lam * np.diag(d), g)
+            except np.linalg.LinAlgError:
+                lam *= 10
+                continue
+            xn = x + dx
+            rn = fun(xn)
+            nfev += 1
+            cn = cost_of(rn)
+            if cn < cost:
+                improved = True
+                break
+            lam *= 5
+        if not improved:
+            break
+        rel = (cost - cn) / max(cost, 1e-300)
+        x, r, cost = xn, rn, cn
+        lam = max(lam / 3, 1e-9)
+        J = jac(x)
+        if rel < tol or np.max(np.abs(dx)) < 1e-12:
+            break
+    return _LMResult(x, r, J, nfev)
+
+
 class Bundle:
     """A reprojection bundle adjustment with switchable parameter blocks."""
 
@@ -228,6 +290,7 @@ class Bundle:
             if self.f_obj[o]:
                 add(("obj", o), [f"obj{o}.{n}" for n in ("rx", "ry", "rz", "tx", "ty", "tz")])
         self.n = len(self.names)
+        self._gsel = [np.flatnonzero((obs.gimbal == gi) & (obs.kind != FREE)) for gi in range(ng)]
 
     # ------------------------------------------------------------------ unpacking
     @staticmethod
@@ -280,16 +343,27 @@ class Bundle:
         return self._pose(self.objects[o], x[self.blocks[("obj", o)]])
 
     # ------------------------------------------------------------------ model
-    def frame_poses(self, x: np.ndarray) -> np.ndarray:
-        """T_cam_obj (F, 4, 4) for every frame at parameters x."""
+    def frame_poses(self, x: np.ndarray, *, objs: np.ndarray | None = None, only_gimbal: int | None = None,
+                    base: np.ndarray | None = None) -> np.ndarray:
+        """T_cam_obj (F, 4, 4) for every frame at parameters x.
+
+        ``objs`` reuses already computed object poses; ``only_gimbal`` fills only that
+        gimbal's frames into a copy of ``base`` (for the gimbal columns of the Jacobian).
+        """
         ob = self.obs
         F = ob.n_frames
-        T = np.zeros((F, 4, 4))
-        objs = np.stack([self.object_at(x, o) for o in range(len(self.objects))]) if self.objects else None
-        free = ob.kind == FREE
-        T[free] = objs[ob.obj[free]]
-        for gi in range(len(self.gimbals)):
-            sel = np.flatnonzero((ob.gimbal == gi) & (ob.kind != FREE))
+        if objs is None:
+            objs = self.object_poses(x)
+        if only_gimbal is None:
+            T = np.zeros((F, 4, 4))
+            free = ob.kind == FREE
+            T[free] = objs[ob.obj[free]]
+            gims = range(len(self.gimbals))
+        else:
+            T = base.copy()
+            gims = [only_gimbal]
+        for gi in gims:
+            sel = self._gsel[gi]
             if len(sel) == 0:
                 continue
             m, back = self.gimbal_at(x, gi)
@@ -304,6 +378,9 @@ class Bundle:
                 To[world] = invert_T(m.T_world_gimbal) @ To[world]
             T[sel] = T_cg @ To
         return T
+
+    def object_poses(self, x: np.ndarray) -> np.ndarray:
+        return np.stack([self.object_at(x, o) for o in range(len(self.objects))]) if self.objects else np.zeros((0, 4, 4))
 
     def predict(self, x: np.ndarray) -> np.ndarray:
         ob = self.obs
@@ -322,6 +399,117 @@ class Bundle:
         r = self.predict(x) - self.obs.uv_px
         # points behind a camera: large finite residual rather than NaN
         return np.nan_to_num(r, nan=1e3).ravel()
+
+    def jacobian(self, x: np.ndarray) -> sp.csr_matrix:
+        """Sparse Jacobian of :meth:`residuals` (2N, n).
+
+        Projection, distortion and intrinsics derivatives are analytic; object-pose columns are
+        analytic through ``p_cam = A (R P + t)``; gimbal columns (axes, backlash, base) use
+        central differences of the per-frame poses only (a few dozen cheap evaluations), chained
+        through the analytic projection Jacobian.
+        """
+        ob = self.obs
+        N = len(ob.frame)
+        objs_x = self.object_poses(x)
+        T = self.frame_poses(x, objs=objs_x)
+        Tf = T[ob.frame]
+        p = np.einsum("nij,nj->ni", Tf[:, :3, :3], ob.P_obj_m) + Tf[:, :3, 3]
+        cam_pt = ob.cam[ob.frame]
+        J_uv_p = np.zeros((N, 2, 3))
+        rows_all, cols_all, vals_all = [], [], []
+
+        def put(pts, col, d_uv):  # d_uv (len(pts), 2)
+            rows_all.append(np.concatenate([2 * pts, 2 * pts + 1]))
+            cols_all.append(np.full(2 * len(pts), col))
+            vals_all.append(np.concatenate([d_uv[:, 0], d_uv[:, 1]]))
+
+        for c in range(len(self.cameras)):
+            sel = np.flatnonzero(cam_pt == c)
+            if len(sel) == 0:
+                continue
+            cam = self.camera_at(x, c)
+            k1, k2, p1, p2, k3 = (list(cam.dist) + [0.0] * 5)[:5]
+            fx, fy = cam.K[0, 0], cam.K[1, 1]
+            P = p[sel]
+            z = P[:, 2]
+            xx, yy = P[:, 0] / z, P[:, 1] / z
+            r2 = xx * xx + yy * yy
+            rad = 1 + k1 * r2 + k2 * r2**2 + k3 * r2**3
+            dR = k1 + 2 * k2 * r2 + 3 * k3 * r2**2
+            xd = xx * rad + 2 * p1 * xx * yy + p2 * (r2 + 2 * xx * xx)
+            yd = yy * rad + p1 * (r2 + 2 * yy * yy) + 2 * p2 * xx * yy
+            a = rad + 2 * xx * xx * dR + 2 * p1 * yy + 6 * p2 * xx
+            b = 2 * xx * yy * dR + 2 * p1 * xx + 2 * p2 * yy
+            d = rad + 2 * yy * yy * dR + 6 * p1 * yy + 2 * p2 * xx
+            # d(uv)/d(x, y) = diag(fx, fy) @ [[a, b], [b, d]]; d(x, y)/dp = [[1/z, 0, -x/z], [0, 1/z, -y/z]]
+            iz = 1 / z
+            J_uv_p[sel, 0, 0] = fx * a * iz
+            J_uv_p[sel, 0, 1] = fx * b * iz
+            J_uv_p[sel, 0, 2] = -fx * (a * xx + b * yy) * iz
+            J_uv_p[sel, 1, 0] = fy * b * iz
+            J_uv_p[sel, 1, 1] = fy * d * iz
+            J_uv_p[sel, 1, 2] = -fy * (b * xx + d * yy) * iz
+            if self.f_intr[c]:
+                c0 = self.blocks[("intr", c)].start
+                zero = np.zeros(len(sel))
+                one = np.ones(len(sel))
+                derivs = [
+                    np.stack([xd, zero], 1), np.stack([zero, yd], 1), np.stack([one, zero], 1), np.stack([zero, one], 1),
+                    np.stack([fx * xx * r2, fy * yy * r2], 1), np.stack([fx * xx * r2**2, fy * yy * r2**2], 1),
+                    np.stack([fx * 2 * xx * yy, fy * (r2 + 2 * yy * yy)], 1),
+                    np.stack([fx * (r2 + 2 * xx * xx), fy * 2 * xx * yy], 1),
+                    np.stack([fx * xx * r2**3, fy * yy * r2**3], 1),
+                ]
+                for k, dv in enumerate(derivs):
+                    put(sel, c0 + k, dv)
+        # object pose columns: p_cam = A (R P + t), R' = exp(dr) R0, t' = t0 + dt
+        objs = objs_x
+        for o in range(len(self.objects)):
+            if ("obj", o) not in self.blocks:
+                continue
+            c0 = self.blocks[("obj", o)].start
+            pts = np.flatnonzero(ob.obj[ob.frame] == o)
+            if len(pts) == 0:
+                continue
+            To = objs[o]
+            A = Tf[pts, :3, :3] @ To[:3, :3].T  # rotation of T_cam_obj times R_obj^-1
+            RP = ob.P_obj_m[pts] @ To[:3, :3].T  # R0 P in the object's parent frame
+            Juv = J_uv_p[pts]
+            JA = np.einsum("nij,njk->nik", Juv, A)  # (n, 2, 3)
+            # d/d dr of A (exp(dr) RP) = -A [RP]x
+            sk = np.zeros((len(pts), 3, 3))
+            sk[:, 0, 1], sk[:, 0, 2] = -RP[:, 2], RP[:, 1]
+            sk[:, 1, 0], sk[:, 1, 2] = RP[:, 2], -RP[:, 0]
+            sk[:, 2, 0], sk[:, 2, 1] = -RP[:, 1], RP[:, 0]
+            Jr = -np.einsum("nij,njk->nik", JA, sk)
+            for k in range(3):
+                put(pts, c0 + k, Jr[:, :, k])
+                put(pts, c0 + 3 + k, JA[:, :, k])
+        # gimbal columns: central differences of the frame poses
+        for key in list(self.blocks):
+            if key[0] not in ("axes", "back", "base"):
+                continue
+            gi = key[1]
+            frames = np.flatnonzero((ob.gimbal == gi) & (ob.kind != FREE) & ((ob.kind == WORLD) | (key[0] != "base")))
+            if len(frames) == 0:
+                continue
+            pts = np.flatnonzero(np.isin(ob.frame, frames))
+            Pobj = ob.P_obj_m[pts]
+            fr = ob.frame[pts]
+            for col in range(self.blocks[key].start, self.blocks[key].stop):
+                h = 1e-6
+                xp, xm = x.copy(), x.copy()
+                xp[col] += h
+                xm[col] -= h
+                Tp = self.frame_poses(xp, objs=objs_x, only_gimbal=gi, base=T)
+                Tm = self.frame_poses(xm, objs=objs_x, only_gimbal=gi, base=T)
+                dp = (np.einsum("nij,nj->ni", Tp[fr, :3, :3] - Tm[fr, :3, :3], Pobj) + Tp[fr, :3, 3] - Tm[fr, :3, 3]) / (2 * h)
+                put(pts, col, np.einsum("nij,nj->ni", J_uv_p[pts], dp))
+        rows = np.concatenate(rows_all) if rows_all else np.zeros(0, int)
+        cols = np.concatenate(cols_all) if cols_all else np.zeros(0, int)
+        vals = np.concatenate(vals_all) if vals_all else np.zeros(0)
+        vals = np.nan_to_num(vals)
+        return sp.csr_matrix((vals, (rows, cols)), shape=(2 * N, self.n))
 
     def sparsity(self) -> sp.csr_matrix:
         ob = self.obs
@@ -355,16 +543,20 @@ class Bundle:
         return sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(2 * len(ob.frame), self.n))
 
     def solve(self, *, loss: str = "soft_l1", f_scale_px: float = 1.0, max_nfev: int = 200,
-              verbose: int = 0) -> BundleResult:
+              verbose: int = 0, analytic: bool = True) -> BundleResult:
         if self.n == 0:
             raise EstimationError("bundle adjustment: no free parameters")
         m = 2 * len(self.obs.frame)
         if m <= self.n:
             raise EstimationError(f"bundle adjustment: {m} residuals cannot determine {self.n} parameters")
         x0 = np.zeros(self.n)
-        res = least_squares(self.residuals, x0, jac_sparsity=self.sparsity(), method="trf",
-                            loss=loss, f_scale=f_scale_px, x_scale="jac", tr_solver="lsmr",
-                            max_nfev=max_nfev, verbose=verbose)
+        if analytic:
+            res = levenberg_marquardt(self.residuals, self.jacobian, x0, f_scale=f_scale_px, robust=loss != "linear",
+                                      max_iter=max_nfev)
+        else:
+            res = least_squares(self.residuals, x0, jac_sparsity=self.sparsity(), method="trf",
+                                loss=loss, f_scale=f_scale_px, x_scale="jac", tr_solver="lsmr",
+                                max_nfev=max_nfev, verbose=verbose)
         r = res.fun.reshape(-1, 2)
         rn = np.linalg.norm(r, axis=1)
         # robust scale from the median absolute residual; inliers within 5 sigma
