@@ -697,14 +697,9 @@ class CalibrationCross(_CodedBoard):
         return [(i, T @ _translate(c, c), self.marker_m) for _, i, T in self._label_frames()]
 
     def _patches(self, px_per_m: float) -> list[PlanarTarget]:
-        out = []
-        for f in self.faces:
-            # Long faces in pieces: a thin beam seen obliquely has a bounding box far larger than
-            # itself, and the renderer works on bounding boxes.
-            w, h = f.size_m
-            n = max(1, int(np.ceil(w / (2 * h))))
-            for k in range(n):
-                out.append(PlanarTarget(_uniform_texture(FACE_GREY), (w / n, h), f.T_board_face @ _translate(k * w / n, 0.0)))
+        # (Cutting the long faces into pieces to shrink their bounding boxes was measured: the
+        # per-patch overhead costs more than the pixels saved.)
+        out = [PlanarTarget(_uniform_texture(FACE_GREY), f.size_m, f.T_board_face) for f in self.faces]
         t = _texels_per_cell(self.cell_m, px_per_m)
         L = self.label_m
         for _, i, T in self._label_frames():

@@ -479,8 +479,9 @@ class Renderer:
         wz = cv2.transform(self._xy[y0:y1, x0:x1], hrow)
         cv2.copyTo(wz, mask, self._wbuf[y0:y1, x0:x1])
 
-    def _roi(self, corners_cam: np.ndarray) -> list[int] | None:
-        """Pixel box [x0, y0, x1, y1) that contains the image of a quad given in the camera frame."""
+    def _roi(self, corners_cam: np.ndarray) -> tuple[list[int], np.ndarray] | None:
+        """Pixel box [x0, y0, x1, y1) containing the image of a quad given in the camera frame,
+        and the quad's visible outline in pixels (densely sampled, so distortion's curvature is kept)."""
         poly = corners_cam if corners_cam[:, 2].min() > _Z_NEAR_M else _clip_polygon(corners_cam, 2, _Z_NEAR_M, True)
         if len(poly) < 3:
             return None
@@ -511,7 +512,7 @@ class Renderer:
         y1 = min(h, int(np.ceil(uv[:, 1].max())) + _ROI_MARGIN_PX + 1)
         if x1 <= x0 or y1 <= y0:
             return None
-        return [x0, y0, x1, y1]
+        return [x0, y0, x1, y1], uv
 
     def _draw(self, target: PlanarTarget, T_cam_target: np.ndarray, canvas: np.ndarray, drawn: list[list[int]]):
         R, t = T_cam_target[:3, :3], T_cam_target[:3, 3]
@@ -520,9 +521,10 @@ class Renderer:
         wm, hm = target.size_m
         quad = np.array([[0, 0], [wm, 0], [wm, hm], [0, hm]], float)
         corners_cam = quad @ R[:, :2].T + t
-        box = self._roi(corners_cam)
-        if box is None:
+        roi = self._roi(corners_cam)
+        if roi is None:
             return None
+        box, outline = roi
         x0, y0, x1, y1 = box
 
         # Homography from undistorted normalised coords to level-0 texture coords.
@@ -535,25 +537,35 @@ class Renderer:
         sx, sy = target.texel_m
         H0 = np.array([[1 / sx, 0, -0.5], [0, 1 / sy, -0.5], [0, 0, 1.0]]) @ Minv
 
-        # Mip level from the largest texture-px per image-px stretch at the visible outline.
-        poly = _clip_polygon(corners_cam, 2, _Z_NEAR_M, True)
-        ab = poly[:, :2] / poly[:, 2:3]
-        hom = np.column_stack([ab, np.ones(len(ab))]) @ H0.T
-        wv = hom[:, 2:3]
-        uvt = hom[:, :2] / wv
-        # d(u, v)/d(a, b) of the homography at each vertex: (H[:2,:2] - uv H[2,:2]) / w.
-        J = (H0[None, :2, :2] - uvt[:, :, None] * H0[None, 2:3, :2]) / wv[:, :, None]
-        ratio = float(np.linalg.svd(J, compute_uv=False)[:, 0].max()) / np.sqrt(self.camera.fx * self.camera.fy)
-        level = max(0, int(np.ceil(np.log2(max(ratio, 1e-12) / MAX_TEXELS_PER_PIXEL))))
-        levels = _mip_levels(target.texture, level)
-        lv = levels[min(level, len(levels) - 1)]
-        A = np.array([[lv.scale, 0, lv.offset], [0, lv.scale, lv.offset], [0, 0, 1.0]])
-        H = A @ H0
-
         xy = self._xy[y0:y1, x0:x1]
-        uv = cv2.perspectiveTransform(xy, H)
-        lo = -0.5 * lv.scale + lv.offset
-        mask = cv2.inRange(uv, (lo, lo), ((cols - 0.5) * lv.scale + lv.offset, (rows - 0.5) * lv.scale + lv.offset))
+        levels = _mip_levels(target.texture, 0)
+        if levels[0].uniform is not None:
+            # A plain face: its mask is its outline, filled (1/16 px vertices); no texture lookup.
+            lv = levels[0]
+            level = 0
+            mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
+            pts = np.round((outline - [x0, y0]) * 16).astype(np.int32)
+            cv2.fillPoly(mask, [pts], 255, lineType=cv2.LINE_8, shift=4)
+        else:
+            # Mip level from the largest texture-px per image-px stretch at the visible outline.
+            poly = _clip_polygon(corners_cam, 2, _Z_NEAR_M, True)
+            ab = poly[:, :2] / poly[:, 2:3]
+            hom = np.column_stack([ab, np.ones(len(ab))]) @ H0.T
+            wv = hom[:, 2:3]
+            uvt = hom[:, :2] / wv
+            # d(u, v)/d(a, b) of the homography at each vertex: (H[:2,:2] - uv H[2,:2]) / w.
+            J = (H0[None, :2, :2] - uvt[:, :, None] * H0[None, 2:3, :2]) / wv[:, :, None]
+            ratio = float(np.linalg.svd(J, compute_uv=False)[:, 0].max()) / np.sqrt(self.camera.fx * self.camera.fy)
+            level = max(0, int(np.ceil(np.log2(max(ratio, 1e-12) / MAX_TEXELS_PER_PIXEL))))
+            levels = _mip_levels(target.texture, level)
+            lv = levels[min(level, len(levels) - 1)]
+            A = np.array([[lv.scale, 0, lv.offset], [0, lv.scale, lv.offset], [0, 0, 1.0]])
+            H = A @ H0
+            uv = cv2.perspectiveTransform(xy, H)
+            lo = -0.5 * lv.scale + lv.offset
+            hi_u = (cols - 0.5) * lv.scale + lv.offset
+            hi_v = (rows - 0.5) * lv.scale + lv.offset
+            mask = cv2.inRange(uv, (lo, lo), (hi_u, hi_v))
         # w = 1/depth along the ray (a, b, 1): nearer surfaces have larger w; w <= 0 is behind.
         # Depth is only tested (and the depth of earlier targets only materialised) where boxes
         # overlap or the plane crosses the near plane; a lone board skips it.

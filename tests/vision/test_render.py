@@ -90,10 +90,19 @@ def test_back_side_is_not_drawn(renderer):
     assert np.all(img_b == 60)  # background only
 
 
+def _tex(value: int, plain: bool) -> np.ndarray:
+    """A 64x64 texture of one value; not plain = one texel differs (takes the remap path)."""
+    t = np.full((64, 64), value, np.uint8)
+    if not plain:
+        t[0, 0] = 128
+    return t
+
+
+@pytest.mark.parametrize("plain", [True, False])
 @pytest.mark.parametrize("near_first", [True, False])
-def test_nearer_target_occludes_farther(renderer, near_first):
-    black = PlanarTarget(np.zeros((4, 4), np.uint8), (0.4, 0.4))
-    white = PlanarTarget(np.full((4, 4), 255, np.uint8), (1.0, 1.0))
+def test_nearer_target_occludes_farther(renderer, near_first, plain):
+    black = PlanarTarget(_tex(0, plain), (0.4, 0.4))
+    white = PlanarTarget(_tex(255, plain), (1.0, 1.0))
     near = (black, make_T(np.eye(3), [-0.2, -0.2, 4.0]))
     far = (white, make_T(np.eye(3), [-0.5, -0.5, 4.5]))
     items = [near, far] if near_first else [far, near]
@@ -104,9 +113,10 @@ def test_nearer_target_occludes_farther(renderer, near_first):
     assert img[10, 10] == 60
 
 
-def test_target_crossing_the_camera_plane(renderer, camera):
+@pytest.mark.parametrize("plain", [True, False])
+def test_target_crossing_the_camera_plane(renderer, camera, plain):
     """A floor seen from just above: part of it is behind the camera; the rest is drawn."""
-    target = PlanarTarget(np.full((4, 4), 255, np.uint8), (10.0, 10.0))
+    target = PlanarTarget(_tex(255, plain), (10.0, 10.0))
     R = exp_so3([-np.pi / 2, 0, 0])  # target y -> camera -z, target z (into the floor) -> camera +y (down)
     T = make_T(R, [-5.0, 0.5, 5.0])  # the floor 0.5 m below the camera, from 5 m ahead to 5 m behind
     img = renderer.render([(target, T)], noise_sigma_dn=0, blur_sigma_px=0)
