@@ -274,3 +274,32 @@ def test_analyze_cli_json_and_report(tmp_path, capsys):
     assert rc == 2
     assert "stereotrack: error:" in capsys.readouterr().err
 
+
+
+def test_analyze_of_a_track_recording_matches_track_json(tmp_path, capsys):
+    """`stereotrack track --record` then `stereotrack analyze`: the tip statistics the analysis
+    computes from the recording are the ones `track --json` printed for the same run."""
+    from stereotrack.cli import main
+
+    rec = tmp_path / "run.rrd"
+    assert main(["track", "--duration", "4", "--frame-rate", "15", "--record", str(rec), "--json"]) == 0
+    tr = json.loads(capsys.readouterr().out)
+    assert tr["publisher"]["dropped"] == 0  # else the recording cannot hold every result
+    assert main(["analyze", str(rec), "--json"]) == 0
+    st = json.loads(capsys.readouterr().out)["tracking"]
+    assert st["frames"] == tr["frames"] > 0
+    # the same latency samples (exposure -> published), the same percentiles
+    assert st["latency_ms"]["total"]["p50"] == pytest.approx(tr["latency_ms"]["p50"], rel=1e-9)
+    assert st["latency_ms"]["total"]["p99"] == pytest.approx(tr["latency_ms"]["p99"], rel=1e-9)
+    assert st["latency_ms"]["total"]["max"] == pytest.approx(tr["latency_ms"]["max"], rel=1e-9)
+    # track times the rate by publish instants, the recording by capture times: the spans
+    # differ by the latency jitter of the first and last frame only
+    assert st["stereo_rate_hz"] == pytest.approx(tr["stereo_rate_hz"], rel=0.05)
+    # tip measured in the same frames
+    assert st["tip_samples"] / st["frames"] == pytest.approx(tr["tip_measured_fraction"], abs=1e-12)
+    # running drop counts: the recording holds each frame's snapshot, track the count at stop
+    for k, v in st["dropped"].items():
+        assert v <= tr["dropped"].get(k, tr["faults"].get(k)), k
+    for k in ("unpaired", "cam0", "cam1"):
+        if k in tr["dropped"] and k in st["dropped"]:
+            assert tr["dropped"][k] - st["dropped"][k] <= 2
