@@ -5,12 +5,15 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from vision.boards import (
     ID_RANGES,
     CalibrationCross,
     LengthBar,
     MarkerBoard,
+    PrintSheet,
     board_by_name,
     board_from_dict,
     check_disjoint_ids,
@@ -18,6 +21,7 @@ from vision.boards import (
     sheet_pixels,
     sheet_png,
     sheet_svg,
+    texture_rects,
 )
 from vision.camera import CameraModel
 from vision.errors import InputError
@@ -218,3 +222,17 @@ def test_targets_are_cached_objects():
     t = b.targets(4000.0)[0]
     assert t.texture.shape == (2400, 1600) and t.size_m == (0.4, 0.6)
     assert make_T is not None
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 12), st.integers(1, 12), st.integers(0, 2**31 - 1))
+def test_texture_rects_reproduce_the_texture(rows, cols, seed):
+    """Rasterising the rectangles of any binary texture at 1 dot per texel gives it back exactly."""
+    tex = np.where(np.random.default_rng(seed).random((rows, cols)) < 0.5, 0, 255).astype(np.uint8)
+    texel_m = 0.0254 / 100  # 100 dpi: one dot per texel
+    rects = texture_rects(tex, (cols * texel_m, rows * texel_m))
+    img = sheet_png(PrintSheet("t", (cols * texel_m, rows * texel_m), rects), 100.0)
+    assert np.array_equal(img, tex)
+    # Rectangles never overlap: their areas add up to the black area.
+    area = ((rects[:, 2] - rects[:, 0]) * (rects[:, 3] - rects[:, 1])).sum() / texel_m**2
+    assert abs(area - (tex == 0).sum()) < 1e-6
