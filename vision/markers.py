@@ -215,6 +215,9 @@ def _edge_corners(img: np.ndarray, quads: np.ndarray, cells: int) -> tuple[np.nd
     reach = np.clip(0.6 * module, 1.5, 6.0)  # half a module in, half out: border and quiet zone
     d = vec / np.maximum(side, 1e-9)[..., None]
     n = np.stack([d[..., 1], -d[..., 0]], -1)  # outward normals for clockwise corners (y down)
+    # Shoelace area: positive for OpenCV's clockwise order; flip the normals of any other quad.
+    area = (quads[..., 0] * quads[:, [1, 2, 3, 0], 1] - quads[:, [1, 2, 3, 0], 0] * quads[..., 1]).sum(1)
+    n = n * np.where(area < 0, -1.0, 1.0)[:, None, None]
     t = np.linspace(0.15, 0.85, S)
     u = np.linspace(-1.0, 1.0, P)
     base = quads[:, :, None, :] + (t[None, None, :, None] * side[..., None, None]) * d[:, :, None, :]  # (M,4,S,2)
