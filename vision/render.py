@@ -108,7 +108,6 @@ _GRID_CACHE: OrderedDict[tuple, tuple[np.ndarray, np.ndarray, tuple[float, float
 _MIP_CACHE: OrderedDict[int, tuple[np.ndarray, list]] = OrderedDict()
 _NOISE_CACHE: dict[int, np.ndarray] = {}
 _BG_CACHE: dict[tuple, np.ndarray] = {}
-_XY_CACHE: dict[tuple, np.ndarray] = {}
 _MAX_GRIDS = 8
 _GRID_STEP_PX = 4
 _MAX_MIPS = 256
@@ -329,7 +328,7 @@ class Renderer:
     def __init__(self, camera: CameraModel):
         self.camera = camera
         a, b, self._box = undistorted_grid(camera)
-        self._xy = _interleaved(camera, a, b)
+        self._a, self._b = a, b  # (height, width) float32 planes of x/z and y/z
         w, h = camera.image_size
         self._canvas = np.empty((h, w), np.float32)
         self._wbuf = np.zeros((h, w), np.float32)
@@ -474,10 +473,9 @@ class Renderer:
     # ------------------------------------------------------------------ internals
     def _materialise(self, pending) -> None:
         """Write the depth of an already drawn target into the depth buffer."""
-        (x0, y0, x1, y1), hrow, mask = pending
+        (x0, y0, x1, y1), w, mask = pending
         self._pending.remove(pending)
-        wz = cv2.transform(self._xy[y0:y1, x0:x1], hrow)
-        cv2.copyTo(wz, mask, self._wbuf[y0:y1, x0:x1])
+        cv2.copyTo(w, mask, self._wbuf[y0:y1, x0:x1])
 
     def _roi(self, corners_cam: np.ndarray) -> tuple[list[int], np.ndarray] | None:
         """Pixel box [x0, y0, x1, y1) containing the image of a quad given in the camera frame,
@@ -537,7 +535,12 @@ class Renderer:
         sx, sy = target.texel_m
         H0 = np.array([[1 / sx, 0, -0.5], [0, 1 / sy, -0.5], [0, 0, 1.0]]) @ Minv
 
-        xy = self._xy[y0:y1, x0:x1]
+        # Per-pixel planes, elementwise (cv2.perspectiveTransform / cv2.transform on the
+        # interleaved grid are 5-50x slower than these SIMD ops).
+        a = self._a[y0:y1, x0:x1]
+        b = self._b[y0:y1, x0:x1]
+        # w = 1/depth along the ray (a, b, 1): nearer surfaces have larger w; w <= 0 is behind.
+        w = cv2.addWeighted(a, float(H0[2, 0]), b, float(H0[2, 1]), float(H0[2, 2]))
         levels = _mip_levels(target.texture, 0)
         if levels[0].uniform is not None:
             # A plain face: its mask is its outline, filled (1/16 px vertices); no texture lookup.
@@ -559,47 +562,33 @@ class Renderer:
             level = max(0, int(np.ceil(np.log2(max(ratio, 1e-12) / MAX_TEXELS_PER_PIXEL))))
             levels = _mip_levels(target.texture, level)
             lv = levels[min(level, len(levels) - 1)]
-            A = np.array([[lv.scale, 0, lv.offset], [0, lv.scale, lv.offset], [0, 0, 1.0]])
-            H = A @ H0
-            uv = cv2.perspectiveTransform(xy, H)
+            H = np.array([[lv.scale, 0, lv.offset], [0, lv.scale, lv.offset], [0, 0, 1.0]]) @ H0
+            u = cv2.addWeighted(a, float(H[0, 0]), b, float(H[0, 1]), float(H[0, 2]))
+            v = cv2.addWeighted(a, float(H[1, 0]), b, float(H[1, 1]), float(H[1, 2]))
+            cv2.divide(u, w, dst=u)
+            cv2.divide(v, w, dst=v)
             lo = -0.5 * lv.scale + lv.offset
-            hi_u = (cols - 0.5) * lv.scale + lv.offset
-            hi_v = (rows - 0.5) * lv.scale + lv.offset
-            mask = cv2.inRange(uv, (lo, lo), (hi_u, hi_v))
-        # w = 1/depth along the ray (a, b, 1): nearer surfaces have larger w; w <= 0 is behind.
+            mask = cv2.inRange(u, lo, (cols - 0.5) * lv.scale + lv.offset)
+            cv2.bitwise_and(mask, cv2.inRange(v, lo, (rows - 0.5) * lv.scale + lv.offset), dst=mask)
         # Depth is only tested (and the depth of earlier targets only materialised) where boxes
         # overlap or the plane crosses the near plane; a lone board skips it.
         wbuf = self._wbuf[y0:y1, x0:x1]
-        wz = None
         overlaps = [p for p in self._pending if p[0][0] < x1 and x0 < p[0][2] and p[0][1] < y1 and y0 < p[0][3]]
-        overlaps_any = overlaps or any(b[0] < x1 and x0 < b[2] and b[1] < y1 and y0 < b[3] for b in drawn)
-        if overlaps_any or corners_cam[:, 2].min() <= _Z_NEAR_M:
+        overlaps_any = overlaps or any(q[0] < x1 and x0 < q[2] and q[1] < y1 and y0 < q[3] for q in drawn)
+        tested = bool(overlaps_any or corners_cam[:, 2].min() <= _Z_NEAR_M)
+        if tested:
             for p in overlaps:
                 self._materialise(p)
-            wz = cv2.transform(xy, H0[2:3])
-            cv2.bitwise_and(mask, cv2.compare(wz, wbuf, cv2.CMP_GT), dst=mask)
+            cv2.bitwise_and(mask, cv2.compare(w, wbuf, cv2.CMP_GT), dst=mask)
         if not cv2.countNonZero(mask):
             return None
         if lv.uniform is not None:
             canvas[y0:y1, x0:x1][mask != 0] = lv.uniform  # a plain face: nothing to sample
         else:
-            sampled = cv2.remap(lv.texture, uv, None, lv.interp, borderMode=cv2.BORDER_REPLICATE)
+            sampled = cv2.remap(lv.texture, u, v, lv.interp, borderMode=cv2.BORDER_REPLICATE)
             cv2.accumulateWeighted(sampled, canvas[y0:y1, x0:x1], 1.0, mask=mask)
-        if wz is not None:
-            cv2.copyTo(wz, mask, wbuf)
+        if tested:
+            cv2.copyTo(w, mask, wbuf)
         else:
-            self._pending.append((box, H0[2:3].copy(), mask))
+            self._pending.append((box, w, mask))
         return box, level
-
-
-def _interleaved(camera: CameraModel, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    key = _camera_key(camera)
-    with _LOCK:
-        hit = _XY_CACHE.get(key)
-    if hit is None:
-        hit = np.ascontiguousarray(np.stack([a, b], -1))
-        with _LOCK:
-            _XY_CACHE[key] = hit
-            while len(_XY_CACHE) > _MAX_GRIDS:
-                _XY_CACHE.pop(next(iter(_XY_CACHE)))
-    return hit
