@@ -317,7 +317,8 @@ class Renderer:
     so pass the same :class:`PlanarTarget` objects frame after frame (boards cache theirs).
 
     Cost: the background (with its noise) is a copy of a cached frame; only the boxes around
-    the targets are computed, so a frame costs ~1 ms plus ~25 ns per covered pixel.
+    the targets are computed: ~0.5 ms per frame plus ~50 ns per pixel of the targets' bounding boxes
+    (bicubic texture sampling dominates), measured with `stereotrack bench detect`.
 
     Examples
     --------
