@@ -15,8 +15,8 @@ Set-up (simulator truth is used here only to stage the scene, as a test would):
 4. the loop runs as in ``stereotrack track`` but without control (the images are fixed), once
    with ROI tracking and once forced to full-frame detection (re-acquisition cost).
 
-Latency here is "frame available -> tip published" (exposure time = availability time in a
-replay). The simulated servos and the pty share the 2 cores with the loop: a pessimistic setup.
+Latency here is "frame available -> tip published"; the replayed frames carry a mid-exposure
+stamp ``readout_s`` (15 ms) before their availability, as a real camera's would. The simulated servos and the pty share the 2 cores with the loop: a pessimistic setup.
 """
 
 from __future__ import annotations
@@ -82,7 +82,7 @@ class ReplaySource:
 
 def run_bench(*, n_pairs: int = 300, clip: int = 60, workers: int = 2, method: str = "midpoint",
               modes=("roi", "full"), depth: int = 2, scene_dt_s: float = 1.0 / 100.0, progress: bool = True,
-              rig_yaml=None) -> dict:
+              rig_yaml=None, readout_s: float = 0.015) -> dict:
     """Run the benchmark; returns the JSON-able result (see ``stereotrack bench track``)."""
     from tqdm import tqdm
 
@@ -147,7 +147,9 @@ def run_bench(*, n_pairs: int = 300, clip: int = 60, workers: int = 2, method: s
                 period = 2 * (clip - 1)
                 j = k % period
                 idx = j if j < clip else period - j  # back and forth through the clip
-                t = time.monotonic_ns()
+                # a camera delivers a frame after its exposure (half the exposure + readout): the
+                # encoder samples around the exposure time already exist when it arrives
+                t = time.monotonic_ns() - int(readout_s * 1e9)
                 for c in cams:
                     sources[c].push(Frame(c, k, t, images[c][idx]))
                 bar.update(1)

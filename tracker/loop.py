@@ -93,6 +93,8 @@ class TrackerConfig:
     max_interp_gap_s : a frame whose exposure falls between encoder samples further apart than
         this gets no pose (the axis may have accelerated in the gap): no measurement.
     servo_nice : niceness of the servo thread (negative = higher priority; None: unchanged).
+    backlash_rad : gear backlash at the gimbal axis (one value, or per servo id) compensated
+        with a play model on the encoder angles (0: none).
     motion_compensation : shift the camera poses by the filter's velocity times each frame's
         offset from the pair time, so the triangulation sees simultaneous exposures.
     keep_results : results kept in memory for scoring (oldest dropped).
@@ -127,6 +129,7 @@ class TrackerConfig:
     max_encoder_rtt_s: float = 0.01
     max_interp_gap_s: float = 0.03
     servo_nice: int | None = None
+    backlash_rad: float | dict = 0.0
     motion_compensation: bool = True
     keep_results: int = 200_000
     gil_switch_interval_s: float | None = 0.0005
@@ -277,6 +280,7 @@ class Tracker:
         self._servo_t0_ns: int | None = None
         self._servo_last_ok_ns: dict[str, int] = {}
         self._servo_period_ms: deque = deque(maxlen=20_000)
+        self._play_out: dict[int, float] = {}
         self._t_start_ns: int | None = None
         self._t_stop_ns: int | None = None
         self._first_result_ns: int | None = None
@@ -451,6 +455,8 @@ class Tracker:
             st = state_from_sample(g, model, sample)
             ids = (model.pan.servo_id, model.tilt.servo_id)
             if st.ok:
+                if self.config.backlash_rad:
+                    st = replace(st, pan_rad=self._play(ids[0], st.pan_rad), tilt_rad=self._play(ids[1], st.tilt_rad))
                 t_ns = int(st.t_ns)
                 if t_req is not None and all(i in t_rep for i in ids):
                     t_mid = [(int(t_req) + int(t_rep[i])) // 2 for i in ids]
@@ -472,6 +478,23 @@ class Tracker:
                 with self._faults_lock:
                     if gap_s > self.faults["servo_silent_s"]:
                         self.faults["servo_silent_s"] = round(gap_s, 3)
+
+    def _play(self, servo_id: int, theta_rad: float) -> float:
+        """Backlash compensation: the gear output follows the encoder's (motor-side) angle only
+        once it leaves a dead band of width ``backlash_rad`` around the output; replaying that
+        play operator on the encoder stream estimates the output angle. The power-up state is
+        unknown (assumed centred): the estimate is right after the first reversal."""
+        b = self.config.backlash_rad
+        half = 0.5 * float(b.get(servo_id, 0.0) if isinstance(b, dict) else b)
+        out = self._play_out.get(servo_id)
+        if out is None or half <= 0:
+            out = theta_rad
+        elif theta_rad - out > half:
+            out = theta_rad - half
+        elif theta_rad - out < -half:
+            out = theta_rad + half
+        self._play_out[servo_id] = out
+        return out
 
     def _servo_main(self) -> None:
         if self.config.servo_nice is not None:

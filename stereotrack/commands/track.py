@@ -57,6 +57,9 @@ def register(sub, group) -> None:
                    help="virtual rig crane motion (default: the YAML's, slewing +-60 deg)")
     p.add_argument("--boom-deg", type=float, default=None, help="virtual rig: boom angle of the slewing motion [deg]")
     p.add_argument("--no-roi", action="store_true", help="always detect on the full frame")
+    p.add_argument("--backlash-deg", type=float, default=None,
+                   help="gear backlash at the gimbal axes to compensate [deg] (virtual rig default: the gear data-sheet "
+                   "value of its YAML, servo_defaults.backlash_deg; hardware default 0)")
     p.add_argument("--rig-yaml", default=None, help="virtual rig description (default: the shipped virtual_rig.yaml)")
     p.add_argument("--save-truth", default=None, metavar="DIR", help="virtual rig: save the run's truth (npz + json)")
     p.add_argument("--json", action="store_true", help="print one JSON object (and no status line)")
@@ -249,7 +252,12 @@ def _track(args) -> int:
             pub = RerunPublisher(spawn=args.viewer, record_path=args.record, serve=args.serve or False)
             pub.start(rig, recording_name=f"stereotrack track ({extra['rig']})")
             cameras = {k: ImageTap(s, pub) for k, s in cameras.items()}
+        backlash_deg = args.backlash_deg
+        if backlash_deg is None:
+            backlash_deg = float((vr.config.get("servo_defaults") or {}).get("backlash_deg", 0.0)) if vr else 0.0
+        extra["backlash_compensation_deg"] = backlash_deg
         cfg = TrackerConfig(method=args.method, filter_model=args.filter, frame_period_s=1.0 / frame_rate,
+                            backlash_rad=math.radians(backlash_deg),
                             use_roi=not args.no_roi, profile_velocity=int((vr.servo_profile if vr else {}).get("profile_velocity", 300)),
                             profile_acceleration=int((vr.servo_profile if vr else {}).get("profile_acceleration", 80)))
         tr = Tracker(rig, cameras, bus, config=cfg, sinks=[pub] if pub is not None else [], arm=arm)
@@ -288,6 +296,8 @@ def _track(args) -> int:
             vr.stop()
     if stats is None:
         print("stereotrack: interrupted before the tracker started", file=sys.stderr)
+        if args.json:
+            print_json({"frames": 0, "interrupted": True, "torque_off": torque_off, **extra})
         return 0
     extra.update(method=args.method, interrupted=interrupted, torque_off=torque_off,
                  recording=str(Path(args.record)) if args.record else None)

@@ -115,3 +115,129 @@ def test_occluded_board_is_bridged_and_reacquired():
     assert after and all(r.tip_world_m is not None for r in after)
     assert st.faults["reacquisitions"] > 0
     assert st.faults["lost_frames"] >= len(during)
+
+
+# ============================================================================ virtual rig
+def _virtual_rig_run(duration_s: float, *, faults=None, motion=True):
+    """Run the tracker on the virtual rig (simulator-truth rig file), gimbals pre-aimed at the
+    tip (test staging through truth, as an operator pointing the cameras at start). ``faults``
+    is called with (vr, t_since_start_s) from the status callback."""
+    from hardware.dynamixel import DynamixelBus
+    from hardware.gimbal import GimbalPair, aim_angles
+    from hardware.sim.scene import motion_from_dict
+    from hardware.sim.virtual_rig import VirtualRig
+
+    vr = VirtualRig.from_yaml()
+    vr.start(cameras=False, motion=False)
+    rig = vr.truth_rig()
+    bus = DynamixelBus(vr.port, vr.bus_baudrate)
+    bus.open()
+    try:
+        pair = GimbalPair(bus, rig.gimbals)
+        bus.configure_extended_position(pair.ids, **vr.servo_profile)
+        tip = vr.truth_tip_world_m()
+        pair.command({g: aim_angles(m, tip) for g, m in rig.gimbals.items()})
+        time.sleep(1.5)
+        cfg = TrackerConfig(frame_period_s=1.0 / vr.camera_settings.frame_rate_hz, backlash_rad=math.radians(0.03))
+        tr = Tracker(rig, vr.cameras, bus, config=cfg)
+        t0 = time.monotonic()
+
+        def status(t):
+            if faults is not None:
+                faults(vr, time.monotonic() - t0)
+
+        tr.start()
+        if motion:
+            vr.crane.set_motion(motion_from_dict(vr.config["crane"]["motion"]))
+        stats = tr.run(duration_s, status=status, status_period_s=0.1)
+        torque = {i: bus.torque_enabled(i) for i in pair.ids}
+    finally:
+        bus.close()
+        vr.stop()
+    return vr, tr, stats, torque
+
+
+def _vr_errors(vr, tr, t_from_ns=0):
+    return np.array([np.linalg.norm(r.tip_world_m - vr.truth_tip_world_m(r.t_ns)) for r in tr.results
+                     if r.tip_world_m is not None and r.t_ns >= t_from_ns])
+
+
+def test_virtual_rig_tracks_the_slewing_crane_through_faults():
+    """One short run with every fault: a camera dropping 20 % of its frames throughout, the
+    board occluded for 1 s, servo 3 (gimbal1 pan) silent for 2 s. Scored against truth."""
+    marks = {}
+
+    def faults(vr, t):
+        if "drop" not in marks:
+            vr.cameras["cam1"].drop_probability = 0.2
+            marks["drop"] = time.monotonic_ns()
+        if t > 4.0 and "occlude" not in marks:
+            vr.scene.occlude("tip_board", 1.0)
+            marks["occlude"] = time.monotonic_ns()
+        if t > 7.0 and "silence" not in marks:
+            vr.bus.faults.silence(3, 2.0)
+            marks["silence"] = time.monotonic_ns()
+
+    vr, tr, st, torque = _virtual_rig_run(12.0, faults=faults)
+    assert st.frames > 2 * 12.0  # alive (the rate depends on the machine's load)
+    # the faults were seen and survived
+    assert st.dropped["cam1_source"] > 0
+    assert st.faults["servo_silent_s"] >= 1.5
+    occ0 = marks["occlude"]
+    during = [r for r in tr.results if occ0 + 0.2e9 < r.t_ns < occ0 + 0.8e9]
+    assert during and all(r.tip_world_m is None for r in during)
+    after_occ = [r for r in tr.results if occ0 + 1.5e9 < r.t_ns < marks["silence"]]
+    assert sum(r.tip_world_m is not None for r in after_occ) >= 0.5 * len(after_occ)  # re-acquired
+    after_silence = [r for r in tr.results if r.t_ns > marks["silence"] + 2.5e9]
+    assert after_silence and sum(r.tip_world_m is not None for r in after_silence) >= 0.5 * len(after_silence)
+    # accuracy against truth (median: robust to the loaded machine's timing outliers)
+    err = _vr_errors(vr, tr)
+    assert len(err) > 30
+    assert np.median(err) < 0.004, f"median tip error {np.median(err) * 1e3:.2f} mm"
+    # the target stayed in both cameras' (true) views on every frame after the start
+    from vision.transforms import invert_T
+
+    for cam, model in vr.true_cameras.items():
+        frames = [ft for ft in vr.truth.frames(cam) if ft.t_true_ns > marks["drop"] + 1e9]
+        uv = np.array([model.project_world(invert_T(ft.T_world_cam), np.asarray(ft.tip_world_m)[None])[0] for ft in frames])
+        assert model.in_image(uv).mean() > 0.97, cam
+    assert not any(torque.values())  # torque off after the run
+
+
+@pytest.mark.slow
+def test_virtual_rig_tip_accuracy_while_slewing():
+    """30 s of the scripted slew with the true rig: tip RMS against truth (target <= 2 mm)."""
+    vr, tr, st, torque = _virtual_rig_run(30.0)
+    err = _vr_errors(vr, tr, t_from_ns=min(r.t_ns for r in tr.results) + int(3e9))
+    rms = math.sqrt(np.mean(err**2))
+    assert rms < 0.002, f"tip RMS {rms * 1e3:.2f} mm, median {np.median(err) * 1e3:.2f} mm over {len(err)}"
+
+
+def test_sigint_ends_a_run_cleanly(tmp_path):
+    """`stereotrack track` interrupted by SIGINT: exit 0, torque off, summary printed,
+    recording flushed and readable."""
+    import json
+    import signal
+    import subprocess
+
+    rrd = tmp_path / "run.rrd"
+    exe = Path(sys.executable).parent / "stereotrack"
+    p = subprocess.Popen([str(exe), "track", "--duration", "60", "--json", "--record", str(rrd)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(15.0)  # start-up (imports, gain design, servo set-up) and a few seconds of tracking
+        p.send_signal(signal.SIGINT)
+        out, err = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 0, err[-2000:]
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["interrupted"] is True and summary["torque_off"] is True
+    assert summary["frames"] > 0
+    from tracker.recording import RecordingReader
+
+    with RecordingReader(rrd) as rec:
+        ents = rec.entities()
+    assert any(e.startswith("timeseries/latency") for e in ents)
+    assert "world/cam0" in ents
