@@ -311,7 +311,7 @@ class Renderer:
     Notes
     -----
     Construction computes (or fetches from a module cache shared by all renderers of an identical
-    camera model) the undistorted normalised coordinates of every pixel, about 1.6 s for
+    camera model) the undistorted normalised coordinates of every pixel, about 0.5-1.5 s for
     1626x1236. A Renderer keeps scratch buffers, so one instance must not render from two
     threads at once; use one per camera thread. Textures' mip chains are cached by identity,
     so pass the same :class:`PlanarTarget` objects frame after frame (boards cache theirs).
