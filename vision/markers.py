@@ -22,6 +22,11 @@ noise 2 DN and blur 0.7 px (``stereotrack bench detect``):
 * ``"contour"`` (~0.70 px): CORNER_REFINE_CONTOUR. ``"apriltag"``: CORNER_REFINE_APRILTAG
   (slow: seconds per frame). ``"none"`` (~0.72 px): the thresholded contour's corners.
 
+Harder rendered cases, subpix vs cornersubpix RMS [px]: board at 8-12 m 0.056 vs 0.24; 12-16 m
+0.13 vs 0.27; blur 1.5 px 0.038 vs 0.29; noise 6 DN 0.055 vs 0.17; a non-linear sensor response
+(gamma 0.6 after the blur, which moves every 50 % crossing) 0.37 vs 0.49. Real images add
+lens blur asymmetry and response non-linearity the renderer does not model.
+
 Dictionaries: any OpenCV predefined name (``DICT_4X4_250``, ``DICT_APRILTAG_36h11``, ...) or a
 custom dictionary in OpenCV's YAML format (``nmarkers``, ``markersize``, ``maxCorrectionBits``,
 ``marker_0: "0101..."``...), passed as text to :func:`dictionary_from_yaml` (this package does
