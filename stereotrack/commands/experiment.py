@@ -47,6 +47,21 @@ def register(sub, group) -> None:
     common(p, "experiments/crane-circles")
     p.set_defaults(func=_crane)
 
+    p = g.add_parser("budget", help="error budget: pixel noise, encoder quantisation, backlash, timing, calibration",
+                     description="First-order error budget of the seed's measurements on the virtual rig's TRUE "
+                     "geometry: the gimbals aimed at each target, the triangulation repeated with one error source "
+                     "at a time (Monte Carlo); 'calibration' uses the rig file (--rig, or the cached calibrated rig) "
+                     "instead of the true models. No live run: seconds to a few minutes.")
+    p.add_argument("--kind", choices=("length-bar", "crane-circles"), default="crane-circles")
+    p.add_argument("--sigma-px", type=float, default=0.05, help="corner noise [px] (default 0.05)")
+    p.add_argument("--samples", type=int, default=100, help="Monte Carlo samples per configuration (default 100)")
+    p.add_argument("--slew-rate-deg-s", type=float, default=6.0, help="crane slewing rate for the timing term (seed: 120 deg in 20 s)")
+    p.add_argument("--rig", metavar="FILE", help="rig file whose calibration error to include (default: the cached calibrated rig)")
+    p.add_argument("--virtual-rig", metavar="YAML", help="virtual rig YAML (default: the shipped one)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a virtual-rig YAML value")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    p.set_defaults(func=_budget)
+
 
 _TABLE2 = (47.25, 52.25, 57.0, 62.0, 67.42, 72.0, 77.0, 82.2, 86.8, 91.9, 96.7, 101.9, 106.9, 111.6, 116.2, 121.2)
 
@@ -98,4 +113,30 @@ def _crane(args) -> int:
     s = res.summary
     print("worst: " + ", ".join(f"{k} {an._fmt(v, 3)} ({'met' if s['target_met'][k] else 'NOT met'})"
                                 for k, v in s["worst"].items()) + f"; {s['elapsed_s']:.0f} s; tables in {args.out}")
+    return 0
+
+
+def _budget(args) -> int:
+    from stereotrack.cli import print_json
+    from tracker import experiments as ex
+
+    if not args.sigma_px >= 0 or args.samples < 1:
+        raise InputError("--sigma-px must be >= 0 and --samples >= 1")
+    vr = ex.make_virtual_rig(args.virtual_rig, ex.parse_overrides(args.set))
+    rig = None
+    path = args.rig or (ex.CALIBRATED_RIG if ex.CALIBRATED_RIG.is_file() else None)
+    if path is not None:
+        from hardware.rig import Rig
+
+        rig = Rig.load(path)
+    res = ex.error_budget(vr, rig, kind=args.kind, sigma_px=args.sigma_px, samples=args.samples,
+                          slew_rate_deg_s=args.slew_rate_deg_s)
+    res["rig"] = str(path) if path is not None else None
+    if args.json:
+        print_json(res)
+        return 0
+    print(f"error budget ({args.kind}, {res['configurations']} configurations, sigma_px {args.sigma_px}):")
+    for s, v in res["sources"].items():
+        print(f"  {s:12s} " + ", ".join(f"{k} {x:.3f}" for k, x in v.items()))
+    print("  combined (random sources, RSS): " + ", ".join(f"{k} {x:.3f}" for k, x in res["combined_rms"].items()))
     return 0

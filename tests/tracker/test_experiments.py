@@ -115,3 +115,27 @@ def test_experiment_cli_bad_input(capsys):
     assert "orientation" in capsys.readouterr().err
     assert main(["experiment", "crane-circles", "--boom-angles", "10", "--json"]) == 2
     assert "outside" in capsys.readouterr().err
+
+
+def test_error_budget_scales_and_switches_off():
+    import copy
+
+    vr = ex.make_virtual_rig()
+    kw = dict(kind="crane-circles", samples=20, booms_deg=[72.0], slews_deg=[0.0, 40.0])
+    a = ex.error_budget(vr, sigma_px=0.05, **kw)
+    b = ex.error_budget(vr, sigma_px=0.10, **kw)
+    z = ex.error_budget(vr, sigma_px=0.0, **kw)
+    # same draws, twice the noise: first order, twice the error
+    assert b["sources"]["pixel"]["tip_3d_mm"] == pytest.approx(2 * a["sources"]["pixel"]["tip_3d_mm"], rel=1e-3)
+    assert z["sources"]["pixel"]["tip_3d_mm"] < 1e-6
+    assert a["sources"]["backlash"]["tip_3d_mm"] > 0 and "calibration" not in a["sources"]
+    vr0 = ex.make_virtual_rig(overrides={"servo_defaults.backlash_deg": 0.0})
+    assert ex.error_budget(vr0, **kw)["sources"]["backlash"]["tip_3d_mm"] < 1e-6
+    # a rig file whose pan zero is one tick off: a calibration error of about one tick's worth
+    rig = copy.deepcopy(vr.truth_rig())
+    rig.provenance = "test"
+    rig.gimbals["gimbal0"].pan.zero_ticks += 1.0
+    c = ex.error_budget(vr, rig, **kw)["sources"]["calibration"]["tip_3d_mm"]
+    assert 0.1 < c < 3 * a["sources"]["encoder"]["max_abs_tip_3d_mm"]
+    lb = ex.error_budget(vr, kind="length-bar", samples=10, angles_deg=[0.0], orientations=["horizontal"])
+    assert set(lb["sources"]) == {"pixel", "encoder", "backlash"} and lb["configurations"] == 1
