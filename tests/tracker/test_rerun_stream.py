@@ -461,3 +461,26 @@ def test_truth_added_after_the_run(tmp_path):
     _, f, e = scalar_series(path, "timeseries/tip_error_mm")
     np.testing.assert_array_equal(f, [r.frame_index for r in results if r.tip_world_m is not None])
     np.testing.assert_allclose(e, err[~np.isnan(err)])
+
+
+def test_sample_recording_follows_the_schema():
+    """recordings/sample.rrd (made by `stereotrack track`) is small, readable and has the
+    documented entities on both timelines."""
+    from pathlib import Path
+
+    path = Path(__file__).parents[2] / "recordings" / "sample.rrd"
+    if not path.exists():
+        pytest.skip("recordings/sample.rrd not generated yet (see recordings/README.md)")
+    assert path.stat().st_size <= 5_000_000
+    s = summarize(path)
+    assert s["frames"] > 30 and s["duration_s"] > 2.0
+    ents = set(s["entities"])
+    for e in ("world/gimbal0", "world/gimbal1", "world/cam0", "world/cam1", "world/tip", "world/markers",
+              "world/tip_trail", "timeseries/tip/x", "timeseries/encoder/gimbal0/pan",
+              "timeseries/image_error/gimbal1/y", "timeseries/pid/gimbal0/tilt", "timeseries/latency/total",
+              "meta/rig"):
+        assert e in ents, e
+    assert s["images"] and all(n > 0 for n in s["images"].values())
+    t_ns, frame, tip = tip_track(path)
+    assert len(frame) > 10 and np.all(np.diff(frame) > 0) and np.all(np.diff(t_ns) > 0)
+    assert np.all(np.isfinite(tip)) and np.all(np.linalg.norm(tip, axis=1) < 20.0)
