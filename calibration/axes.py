@@ -86,6 +86,39 @@ class PatternGeometry:
         return np.concatenate(P), np.concatenate(uv)
 
 
+def grazing_markers(T_cam_obj: np.ndarray, geo: PatternGeometry, ids: np.ndarray, max_view_angle_deg: float) -> np.ndarray:
+    """Boolean mask (M,) of markers seen at more than ``max_view_angle_deg`` from their normal.
+
+    Corners of strongly foreshortened markers are detected with a bias of pixels (on the
+    virtual rig: 1-4 px at 77 deg against 0.02-0.2 px below 65 deg), so they are left out.
+    """
+    out = np.zeros(len(ids), bool)
+    C = invert_T(T_cam_obj)[:3, 3]  # camera centre in the object frame
+    for k, i in enumerate(np.asarray(ids).ravel()):
+        P = geo.corners_m.get(int(i))
+        if P is None:
+            continue
+        n = np.cross(P[1] - P[0], P[3] - P[0])
+        v = C - P.mean(0)
+        cosang = abs(n @ v) / (np.linalg.norm(n) * np.linalg.norm(v))
+        out[k] = np.degrees(np.arccos(np.clip(cosang, 0, 1))) > max_view_angle_deg
+    return out
+
+
+def drop_grazing(camera: CameraModel, geo: PatternGeometry, ids: np.ndarray, corners_px: np.ndarray,
+                 max_view_angle_deg: float = 70.0) -> tuple[np.ndarray, np.ndarray]:
+    """(ids, corners) without the markers seen too obliquely (pose from a first PnP on all)."""
+    P, uv = geo.match(ids, corners_px)
+    if len(P) < 8:
+        return ids, corners_px
+    T, _ = solve_pnp(camera, P, uv)
+    bad = grazing_markers(T, geo, ids, max_view_angle_deg)
+    keep = ~bad
+    if sum(int(i) in geo.corners_m for i in np.asarray(ids)[keep]) < 2:
+        return ids, corners_px
+    return np.asarray(ids)[keep], np.asarray(corners_px)[keep]
+
+
 def solve_pnp(camera: CameraModel, P_obj_m: np.ndarray, uv_px: np.ndarray) -> tuple[np.ndarray, float]:
     """T_cam_obj (4, 4) and the RMS reprojection error [px] from >= 6 correspondences.
 

@@ -313,7 +313,8 @@ def capture_crane_rotation(cap: Capturer, gios, models, cams, stage, joint_value
         c = X.mean(0)
         obs.append(StereoTipObservation(corners[0].mean(0), corners[1].mean(0), tk[0], tk[1]))
         pts.append(c)
-        guess = c
+        # constant-step prediction of the next stop (the stops are evenly spaced along the arc)
+        guess = c if len(pts) < 2 else 2 * c - pts[-2]
     return obs, np.array(pts).reshape(-1, 3)
 
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from calibration.axes import PatternGeometry, solve_pnp
+from calibration.axes import PatternGeometry, drop_grazing, solve_pnp
 from calibration.bundle import WORLD, Bundle, GimbalState, Observations, to_camera_home_base
 from vision.camera import CameraModel
 from vision.errors import EstimationError
@@ -46,6 +46,7 @@ class ExtrinsicsResult:
     n_views: int
     n_points: int
     cov: np.ndarray | None = None
+    views: list = None  # the views as used (grazing markers removed)
 
 
 def average_poses(Ts: list[np.ndarray]) -> np.ndarray:
@@ -56,17 +57,25 @@ def average_poses(Ts: list[np.ndarray]) -> np.ndarray:
 
 def estimate_extrinsics(camera: CameraModel, model: GimbalModel, views: list[CrossView],
                         cross: PatternGeometry, *, name: str = "gimbal", refine: bool = True,
-                        backlash_rad: np.ndarray | None = None) -> ExtrinsicsResult:
+                        backlash_rad: np.ndarray | None = None,
+                        max_view_angle_deg: float | None = 70.0) -> ExtrinsicsResult:
     """Base pose ``T_world_gimbal`` of one gimbal from views of the cross (step 3).
 
     ``model`` is the step-2 gimbal model (any base-frame convention); the result keeps it.
+    Markers seen more obliquely than ``max_view_angle_deg`` are left out (biased corners);
+    ``result.views`` holds the views as used.
 
     Raises EstimationError when no view shows enough cross markers.
     """
     home = to_camera_home_base(model)
     M = model.M_gimbal_cam
     singles, P_all, uv_all, used = [], [], [], []
+    kept = []
     for k, v in enumerate(views):
+        if max_view_angle_deg is not None:
+            ids, cor = drop_grazing(camera, cross, v.ids, v.corners_px, max_view_angle_deg)
+            v = CrossView(v.pan_ticks, v.tilt_ticks, ids, cor, v.approach)
+        kept.append(v)
         P, uv = cross.match(v.ids, v.corners_px)
         if len(P) < 8:
             continue
@@ -83,7 +92,7 @@ def estimate_extrinsics(camera: CameraModel, model: GimbalModel, views: list[Cro
     home.T_world_gimbal = T0
     obs = Observations.empty()
     for j, k in enumerate(used):
-        v = views[k]
+        v = kept[k]
         obs.add_frame(cam=0, gimbal=0, obj=0, kind=WORLD, P_obj_m=P_all[j], uv_px=uv_all[j],
                       ticks=(v.pan_ticks, v.tilt_ticks), approach=v.approach)
     state = GimbalState(home, 0, np.zeros(2) if backlash_rad is None else np.asarray(backlash_rad, float))
@@ -102,4 +111,4 @@ def estimate_extrinsics(camera: CameraModel, model: GimbalModel, views: list[Cro
     per_view = [float(np.sqrt(np.mean(rn[obs.frame == j] ** 2))) for j in range(len(used))]
     out = GimbalModel(model.camera, model.pan, model.tilt, M, home_ref.T_world_gimbal @ invert_T(M))
     return ExtrinsicsResult(out, float(np.sqrt(np.mean(rn**2))), per_view, spread, resid, obs.uv_px.copy(),
-                            len(used), len(obs.frame), cov)
+                            len(used), len(obs.frame), cov, [kept[k] for k in used])

@@ -377,8 +377,8 @@ class CalibrationSession:
                                          offsets_deg=self.s.cross_offsets_deg, search_start=self.start_ticks[c])
                 e = estimate_extrinsics(self.cams[c], self.models[c], cv, self.cross, name=g.name, backlash_rad=back)
                 self.ext.append(e)
-                self.cross_views.append(cv)
-                self.log(f"step 3 {g.name}: {e.n_views} views, rms {e.rms_px:.3f} px, single-view spread "
+                self.cross_views.append(e.views)
+                self.log(f"step 3 {g.name}: {e.n_views} views, rms {e.rms_px:.3f} px (per view {np.round(e.per_view_rms_px, 3).tolist()}), single-view spread "
                          f"{e.per_view_position_spread_mm:.2f} mm")
             self.models = [e.model for e in self.ext]
         self._timed("extrinsics", run)
@@ -418,16 +418,26 @@ class CalibrationSession:
             self.bar.total += s.crane_slew_stops + s.crane_lift_stops + 20
             guess = _tracked_first_guess(self.cap, self.gios, self.models, self.cams, tip_geo, tb.tracked_id,
                                          self.start_ticks)
+            # each rotation in two segments outwards from the start pose, so every stop is near the last
+            sp_all, lp_all, so, lo = [], [], [], []
             h = s.crane_slew_stops // 2 + 1
-            slews = np.radians(np.concatenate([np.linspace(0, 60, h),
-                                               np.linspace(-60, 0, s.crane_slew_stops - h, endpoint=False)]))
-            so, sp = capture_crane_rotation(self.cap, self.gios, self.models, self.cams, self.stage, slews,
-                                            which="slew", tracked_id=tb.tracked_id, first_guess_world=guess)
+            for seg in (np.linspace(0, 60, h), np.linspace(0, -60, s.crane_slew_stops - h + 2)[1:]):
+                self.stage.crane_to("slew", 0.0)
+                o, pts = capture_crane_rotation(self.cap, self.gios, self.models, self.cams, self.stage,
+                                                np.radians(seg), which="slew", tracked_id=tb.tracked_id,
+                                                first_guess_world=guess)
+                so += o
+                sp_all.append(pts)
             self.stage.crane_to("slew", 0.0)
             h = s.crane_lift_stops // 2 + 1
-            lifts = np.radians(np.concatenate([np.linspace(77, 120, h), np.linspace(77, 50, s.crane_lift_stops - h + 1)[1:]]))
-            lo, lp = capture_crane_rotation(self.cap, self.gios, self.models, self.cams, self.stage, lifts,
-                                            which="boom", tracked_id=tb.tracked_id, first_guess_world=guess)
+            for seg in (np.linspace(77, 120, h), np.linspace(77, 50, s.crane_lift_stops - h + 2)[1:]):
+                self.stage.crane_to("boom", np.radians(77.0))
+                o, pts = capture_crane_rotation(self.cap, self.gios, self.models, self.cams, self.stage,
+                                                np.radians(seg), which="boom", tracked_id=tb.tracked_id,
+                                                first_guess_world=guess)
+                lo += o
+                lp_all.append(pts)
+            sp, lp = np.vstack(sp_all), np.vstack(lp_all)
             self.crane = estimate_crane_frame(sp, lp)
             self.T_world_crane = self.crane.T_world_crane
             self.stereo_obs = {"slew": so, "lift": lo}

@@ -10,7 +10,7 @@ from calibration.scoring import camera_pose_errors
 from vision.errors import EstimationError
 from vision.gimbal import GimbalModel
 
-TARGETS = [(0.0, 0.0, 0.4), (0.6, 0.0, 0.2), (-0.6, 0.3, 0.5)]
+TARGETS = [(0.0, 0.0, 0.4), (0.6, 0.0, 0.2), (-0.6, 0.3, 0.5), (0.3, -0.3, 0.8), (-0.3, 0.4, 0.1)]
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +29,7 @@ def test_recovers_base_pose(setup):
     ticks = np.array([(v.pan_ticks, v.tilt_ticks) for v in views] + [(truth.pan.zero_ticks, truth.tilt.zero_ticks)])
     e = camera_pose_errors(res.model, truth, ticks)
     assert e["position_mm"] < 1.0 and e["rotation_deg"] < 0.01
-    assert res.rms_px < 0.35 and res.n_views == 3
+    assert res.rms_px < 0.35 and res.n_views == 5
     assert np.allclose(res.model.M_gimbal_cam, model.M_gimbal_cam)
 
 
