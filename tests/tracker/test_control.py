@@ -194,3 +194,55 @@ def test_sampled_loop_agrees_with_continuous_model():
     assert m["discrete_stable"]
     assert abs(m["discrete_phase_margin_deg"] - m["phase_margin_deg"]) < 2.0
     assert abs(m["discrete_crossover_rad_s"] - m["crossover_rad_s"]) / m["crossover_rad_s"] < 0.05
+
+
+def _closed_loop_tracking(use_feedforward: bool, seconds: float = 6.0):
+    """Frame-rate simulation of one gimbal following a target that circles the crane axis:
+    servo = first-order lag with a velocity limit, detection delay of two frames, image error
+    from the true projection; the controller is the designed AxisController."""
+    g, cam = _gimbal_and_camera()
+    plant = ServoAxisPlant(servo_time_constant_s=0.04, loop_delay_s=2 / 30, sample_period_s=1 / 30,
+                           max_velocity_rad_s=1.5)
+    ctl = AxisController(g, cam, design_gains(plant, 50.0))
+    dt = plant.sample_period_s
+    centre, radius, w = np.array([5.0, 0.0, 0.5]), 3.0, math.radians(20.0)  # 20°/s slewing
+
+    def target(t):
+        return centre + radius * np.array([math.cos(w * t + math.pi), math.sin(w * t + math.pi), 0.0])
+
+    def target_vel(t):
+        return radius * w * np.array([-math.sin(w * t + math.pi), math.cos(w * t + math.pi), 0.0])
+
+    q = ctl.aim_angles(target(0.0), 0.0, 0.0)  # start on target
+    ctl.reset(*q)
+    hist = [(0.0, q.copy())] * 3
+    errs = []
+    sub = 10
+    for k in range(int(seconds / dt)):
+        t = k * dt
+        t_seen, q_seen = hist[-3]  # the frame exposed two periods ago is what we detect now
+        T = g.T_world_cam(*q_seen)
+        p_c = T[:3, :3].T @ (target(t_seen) - T[:3, 3])
+        err_px = np.array([p_c[0] / p_c[2] * cam.fx, p_c[1] / p_c[2] * cam.fy])
+        errs.append(np.hypot(*err_px))
+        ff = ctl.feedforward_rad_s(target(t_seen), target_vel(t_seen), *q_seen) if use_feedforward else (0.0, 0.0)
+        cmd = ctl.update(err_px, q_seen[0], q_seen[1], dt, feedforward_rad_s=ff)
+        goal = np.array(cmd.goal_rad)
+        for _ in range(sub):  # the servo between frames
+            v = np.clip((goal - q) / plant.servo_time_constant_s, -plant.max_velocity_rad_s, plant.max_velocity_rad_s)
+            q = q + v * dt / sub
+        hist.append((t + dt, q.copy()))
+    return np.array(errs)
+
+
+def test_closed_loop_keeps_a_slewing_target_in_view():
+    err_ff = _closed_loop_tracking(True, 12.0)
+    err_fb = _closed_loop_tracking(False, 12.0)
+    half_width_px = 813.0
+    assert err_fb.max() < half_width_px  # never leaves the image, even on feedback alone
+    settled = slice(8 * 30, None)  # after 8 s
+    # type-2 loop: the error for a constant angular rate dies out on feedback alone
+    assert err_fb[settled].max() < 20.0
+    # the filter's velocity as feed-forward removes most of the start-up transient and the rest
+    assert err_ff.max() < 0.2 * err_fb.max()
+    assert err_ff[settled].max() < 2.0
