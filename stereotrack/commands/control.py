@@ -24,7 +24,8 @@ def register(sub, group) -> None:
     p.add_argument("--servo-damping", type=float, default=None, help="use a 2nd-order servo lag with this damping ratio")
     p.add_argument("--max-velocity", type=float, default=None, help="axis velocity limit [rad/s] (default from the profile)")
     p.add_argument("--profile-velocity", type=int, default=60, help="DYNAMIXEL profile velocity [0.229 rpm units] (default 60)")
-    p.add_argument("--gear-ratio", type=float, default=3.0, help="extra reduction gear (default 3)")
+    p.add_argument("--gear-ratio", type=float, default=None, help="extra reduction gear (default: from --rig, else 3)")
+    p.add_argument("--rig", default=None, metavar="FILE", help="take the gear ratio from this rig file (its first gimbal's pan axis)")
     p.add_argument("--integral-ratio", type=float, default=4.0, help="crossover / PI-zero frequency ratio (default 4)")
     p.add_argument("--kp", type=float, default=None, help="check these gains instead of designing (1/s)")
     p.add_argument("--ki", type=float, default=0.0, help="integral gain with --kp (1/s^2)")
@@ -38,6 +39,14 @@ def _margins(args) -> int:
     from stereotrack.cli import print_json
     from tracker.control import ControlGains, ServoAxisPlant, design_gains, margins, plot_design
 
+    if args.gear_ratio is None:
+        if args.rig:
+            from hardware.rig import Rig
+
+            rig = Rig.load(args.rig)
+            args.gear_ratio = next(iter(rig.gimbals.values())).pan.gear_ratio
+        else:
+            args.gear_ratio = 3.0
     for name in ("delay_ms", "rate_hz", "servo_tau_ms", "gear_ratio"):
         v = getattr(args, name)
         if not (v >= 0 if name == "delay_ms" else v > 0):
