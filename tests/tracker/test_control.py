@@ -246,3 +246,22 @@ def test_closed_loop_keeps_a_slewing_target_in_view():
     # the filter's velocity as feed-forward removes most of the start-up transient and the rest
     assert err_ff.max() < 0.2 * err_fb.max()
     assert err_ff[settled].max() < 2.0
+
+
+def test_control_margins_command(tmp_path, capsys):
+    import json
+
+    from stereotrack.cli import main
+
+    png = tmp_path / "bode.png"
+    assert main(["control", "margins", "--phase-margin", "55", "--delay-ms", "40", "--json", "--plot", str(png)]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["designed"] and d["phase_margin_deg"] >= 55.0 - 1e-6
+    assert d["plant"]["loop_delay_s"] == pytest.approx(0.04)
+    assert png.stat().st_size > 10_000
+    # checking given gains: the margin is computed, not the target echoed
+    assert main(["control", "margins", "--kp", str(d["gains"]["kp"] * 2), "--ki", str(d["gains"]["ki"] * 2), "--json"]) == 0
+    d2 = json.loads(capsys.readouterr().out)
+    assert not d2["designed"] and d2["phase_margin_deg"] < d["phase_margin_deg"] - 5
+    assert main(["control", "margins", "--phase-margin", "120"]) == 2
+    assert "phase-margin" in capsys.readouterr().err
