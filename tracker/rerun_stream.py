@@ -447,14 +447,17 @@ class RerunPublisher:
         )
         series = rrb.Vertical(
             rrb.TimeSeriesView(name="tip [m]", origin="timeseries/tip"),
+            rrb.TimeSeriesView(name="crane: slew, boom [rad]", origin="timeseries/boom",
+                               contents=["+ timeseries/boom/slew_rad", "+ timeseries/boom/boom_rad"]),
             rrb.TimeSeriesView(name="image error [px]", origin="timeseries/image_error"),
             rrb.TimeSeriesView(name="encoders [rad]", origin="timeseries/encoder"),
             rrb.TimeSeriesView(name="PID output [rad/s]", origin="timeseries/pid"),
             rrb.TimeSeriesView(name="latency [ms]", origin="timeseries/latency"),
         )
+        events = rrb.TextLogView(name="events", origin="meta/log")
         return rrb.Blueprint(
             rrb.Horizontal(
-                rrb.Vertical(world, rrb.Horizontal(*images), row_shares=[3, 2]),
+                rrb.Vertical(world, rrb.Horizontal(*images), events, row_shares=[6, 4, 1]),
                 series,
                 column_shares=[3, 2],
             ),
