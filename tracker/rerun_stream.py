@@ -427,6 +427,13 @@ class RerunPublisher:
             self._rec.set_time(CAPTURE_TIMELINE, duration=np.timedelta64(int(t), "ns"))
             self._rec.log("meta/log", rr.TextLog(text, level=level))
 
+    @property
+    def recording(self):
+        """The underlying :class:`rerun.RecordingStream` (None before :meth:`start`), for the few
+        extra entities a caller adds itself (e.g. experiment metadata, ``tracker.experiments``).
+        rerun streams are thread-safe; set the time on your own thread or use ``send_columns``."""
+        return self._rec
+
     def _lock(self) -> threading.Lock:
         return self._log_lock
 
