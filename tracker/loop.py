@@ -95,6 +95,10 @@ class TrackerConfig:
     servo_nice : niceness of the servo thread (negative = higher priority; None: unchanged).
     backlash_rad : gear backlash at the gimbal axis (one value, or per servo id) compensated
         with a play model on the encoder angles (0: none).
+    silent_probe_s : a servo that missed a read is only probed this often until it answers.
+    read_retries : the bus driver's retries during the loop (None: unchanged).
+    mono_sigma_m : when only one camera sees the board, its PnP pose feeds the filter with this
+        measurement noise (keeps the track alive to aim the other camera); None: off.
     motion_compensation : shift the camera poses by the filter's velocity times each frame's
         offset from the pair time, so the triangulation sees simultaneous exposures.
     keep_results : results kept in memory for scoring (oldest dropped).
@@ -126,10 +130,13 @@ class TrackerConfig:
     search_after_s: float = 1.0
     max_fit_rms_m: float = 0.01
     max_measure_rate_rad_s: float | None = 0.35
-    max_encoder_rtt_s: float = 0.01
-    max_interp_gap_s: float = 0.03
+    max_encoder_rtt_s: float = 0.02
+    max_interp_gap_s: float = 0.06
     servo_nice: int | None = None
     backlash_rad: float | dict = 0.0
+    mono_sigma_m: float | None = 0.03
+    silent_probe_s: float = 0.25
+    read_retries: int | None = 0
     motion_compensation: bool = True
     keep_results: int = 200_000
     gil_switch_interval_s: float | None = 0.0005
@@ -281,6 +288,7 @@ class Tracker:
         self._servo_last_ok_ns: dict[str, int] = {}
         self._servo_period_ms: deque = deque(maxlen=20_000)
         self._play_out: dict[int, float] = {}
+        self._silent_probe_ns: dict[int, int] = {}
         self._t_start_ns: int | None = None
         self._t_stop_ns: int | None = None
         self._first_result_ns: int | None = None
@@ -345,6 +353,11 @@ class Tracker:
                     self._gimbals.ids, profile_velocity=cfg.profile_velocity,
                     profile_acceleration=cfg.profile_acceleration,
                 )
+            if cfg.read_retries is not None and hasattr(self.bus, "retries"):
+                # in the loop a missed read is a gap in the history, not worth a stall of
+                # several reply timeouts (set-up above and torque-off below keep the retries)
+                self._saved_retries = self.bus.retries
+                self.bus.retries = int(cfg.read_retries)
             self._read_encoders()  # first sample: the goals start where the axes are
             with self._goals_lock:
                 for g in self.gimbal_names:
@@ -392,6 +405,8 @@ class Tracker:
             th.join(timeout=3.0)
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
+        if getattr(self, "_saved_retries", None) is not None:
+            self.bus.retries = self._saved_retries
         if self.bus is not None and self._gimbals is not None and self.config.torque_off_on_stop:
             try:
                 self.bus.set_torque(self._gimbals.ids, False)
@@ -440,12 +455,32 @@ class Tracker:
         """
         from hardware.gimbal import state_from_sample
 
+        # a servo that stopped answering costs a reply timeout (and the driver's retries) on every
+        # read: leave it out of the sync read and probe it every `silent_probe_s` only, so the
+        # other servos keep their rate
+        t_now = self.clock()
+        probe_ns = int(self.config.silent_probe_s * 1e9)
+        ids = []
+        for i in self._gimbals.ids:
+            since = self._silent_probe_ns.get(i)
+            if since is None or t_now - since >= probe_ns:
+                ids.append(i)
+                if since is not None:
+                    self._silent_probe_ns[i] = t_now
+        if not ids:
+            return
         try:
-            sample = self.bus.sync_read_state(self._gimbals.ids)
+            sample = self.bus.sync_read_state(ids)
         except Exception as exc:
             self._fault("servo_read_errors")
             log.debug("encoder read failed: %s", exc)
             return
+        positions = getattr(sample, "positions", {}) or {}
+        for i in ids:
+            if i in positions:
+                self._silent_probe_ns.pop(i, None)
+            elif i not in self._silent_probe_ns:
+                self._silent_probe_ns[i] = t_now
         t_req = getattr(sample, "t_request_ns", None)
         t_rep = getattr(sample, "t_reply_ns", None) or {}
         now = self.clock()
@@ -704,11 +739,26 @@ class Tracker:
             self._fault("fast_gimbal_frames")
             pose = None
         tip = None if pose is None else pose.tip_world_m
+        mono = None
+        if tip is None and not fast and cfg.mono_sigma_m:
+            # no stereo tip: one camera that sees the board still locates it (PnP), far less
+            # precisely in depth; that keeps the filter's track, so the other camera can be
+            # pointed from 3D instead of searching. Never reported as a measured tip.
+            mono = self._mono_tip(dets, T_world_cam)
         with self._state_lock:
-            out = self.kalman.step(t_pair, tip)
+            if tip is not None:
+                out = self.kalman.step(t_pair, tip)
+            elif mono is not None:
+                out = self.kalman.step(t_pair, mono[0], R_m2=np.eye(3) * cfg.mono_sigma_m**2)
+                self._fault("mono_updates")
+            else:
+                out = self.kalman.step(t_pair, None)
             if pose is not None and out.accepted:
                 self._last_T_world_board = pose.T_world_board
                 self._last_tip_m = pose.tip_world_m
+            elif mono is not None and out.accepted:
+                self._last_T_world_board = mono[1]
+                self._last_tip_m = mono[0]
         if out.gated:
             self._fault("gated")
         if tip is None:
@@ -784,6 +834,38 @@ class Tracker:
         if self._first_result_ns is None:
             self._first_result_ns = t7
         self._last_result_ns = t7
+
+    def _mono_tip(self, dets: dict, T_world_cam: dict):
+        """(tip_world_m, T_world_board) from the camera seeing most board markers (solvePnP), or None."""
+        import cv2
+
+        best = None
+        for c, d in dets.items():
+            if c not in T_world_cam:
+                continue
+            on = np.isin(d.ids, self.board.ids)
+            if on.sum() and (best is None or on.sum() > best[1]):
+                best = (c, int(on.sum()), on)
+        if best is None:
+            return None
+        c, _, on = best
+        d = dets[c]
+        obj = self.board.corners_of(d.ids[on]).reshape(-1, 3)
+        img = d.corners_px[on].reshape(-1, 2)
+        cam = self.models[c]
+        try:
+            ok, rvec, tvec = cv2.solvePnP(obj, img, cam.K, cam.dist, flags=cv2.SOLVEPNP_SQPNP)
+        except cv2.error:
+            return None
+        if not ok:
+            return None
+        from vision.transforms import rodrigues_to_T
+
+        T_cam_board = rodrigues_to_T(rvec.ravel(), tvec.ravel())
+        if T_cam_board[2, 3] <= 0:
+            return None
+        T_world_board = T_world_cam[c] @ T_cam_board
+        return apply_T(T_world_board, self.board.tip_point_m), T_world_board
 
     def _motion_compensated(self, T_world_cam: dict, jobs: dict, t_pair: int) -> dict:
         """Camera poses that make the two exposures simultaneous at ``t_pair``.
