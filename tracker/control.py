@@ -314,6 +314,8 @@ class ServoAxisPlant:
     sample_period_s : control period (one stereo frame) [s]; the zero-order hold adds T/2 delay.
     max_velocity_rad_s : the profile velocity at the gimbal axis (after the gear) [rad/s];
         not in the linear model, used as the controller's rate limit and in the step simulation.
+    max_acceleration_rad_s2 : the profile acceleration at the gimbal axis [rad/s²] (inf = none);
+        only in the step simulation (the servo's trapezoidal profile).
     pade_order : order of the Padé approximation of the delay.
     """
 
@@ -323,6 +325,7 @@ class ServoAxisPlant:
     sample_period_s: float = 1.0 / 30.0
     max_velocity_rad_s: float = 1.5
     pade_order: int = 4
+    max_acceleration_rad_s2: float = math.inf
 
     def __post_init__(self) -> None:
         for name in ("servo_time_constant_s", "sample_period_s", "max_velocity_rad_s"):
@@ -337,17 +340,22 @@ class ServoAxisPlant:
         profile_velocity: int,
         gear_ratio: float,
         *,
+        profile_acceleration: int = 0,
         servo_time_constant_s: float = 0.04,
         loop_delay_s: float = 0.05,
         rate_hz: float = 30.0,
     ) -> ServoAxisPlant:
-        """Model from the DYNAMIXEL profile velocity (0.229 rev/min units) and the extra gear."""
+        """Model from the DYNAMIXEL profile velocity (0.229 rev/min units), profile acceleration
+        (214.577 rev/min² units, 0 = unlimited) and the extra gear."""
         motor_rad_s = profile_velocity * PROFILE_VELOCITY_RPM_PER_UNIT * 2 * math.pi / 60.0
+        motor_rad_s2 = (profile_acceleration * PROFILE_ACCELERATION_RPM2_PER_UNIT * 2 * math.pi / 3600.0
+                        if profile_acceleration > 0 else math.inf)
         return cls(
             servo_time_constant_s=servo_time_constant_s,
             loop_delay_s=loop_delay_s,
             sample_period_s=1.0 / rate_hz,
             max_velocity_rad_s=motor_rad_s / gear_ratio,
+            max_acceleration_rad_s2=motor_rad_s2 / gear_ratio,
         )
 
     @property
@@ -536,7 +544,7 @@ def margins(gains: ControlGains, plant: ServoAxisPlant | None = None, *, step: b
 
 def simulate_step(gains: ControlGains, plant: ServoAxisPlant, step_rad: float = 0.1, duration_s: float = 3.0) -> dict:
     """Discrete-time simulation of the real loop (PID at the frame rate, true delay in whole
-    samples, servo lag, velocity saturation) for a target step: checks what the linear model
+    samples, servo lag, velocity and acceleration limits) for a target step: checks what the linear model
     cannot (saturation, anti-windup). Returns time [s], target, camera angle and goal arrays."""
     dt = plant.sample_period_s
     n = int(round(duration_s / dt))
@@ -564,6 +572,8 @@ def simulate_step(gains: ControlGains, plant: ServoAxisPlant, step_rad: float = 
                 omega += h * (wn**2 * (goal - theta) - 2 * plant.servo_damping * wn * omega)
                 v = omega
             v = max(-plant.max_velocity_rad_s, min(plant.max_velocity_rad_s, v))
+            dv = plant.max_acceleration_rad_s2 * h  # the profile's acceleration limit
+            v = max(omega - dv, min(omega + dv, v))
             omega = v
             theta += v * h
         ts.append((k + 1) * dt)

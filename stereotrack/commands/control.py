@@ -23,7 +23,8 @@ def register(sub, group) -> None:
     p.add_argument("--servo-tau-ms", type=float, default=40.0, help="servo position-loop time constant [ms] (default 40)")
     p.add_argument("--servo-damping", type=float, default=None, help="use a 2nd-order servo lag with this damping ratio")
     p.add_argument("--max-velocity", type=float, default=None, help="axis velocity limit [rad/s] (default from the profile)")
-    p.add_argument("--profile-velocity", type=int, default=60, help="DYNAMIXEL profile velocity [0.229 rpm units] (default 60)")
+    p.add_argument("--profile-velocity", type=int, default=300, help="DYNAMIXEL profile velocity [0.229 rpm units] (default 300, as the tracker)")
+    p.add_argument("--profile-acceleration", type=int, default=80, help="DYNAMIXEL profile acceleration [214.577 rpm^2 units, 0 = none] (default 80, as the tracker)")
     p.add_argument("--gear-ratio", type=float, default=None, help="extra reduction gear (default: from --rig, else 3)")
     p.add_argument("--rig", default=None, metavar="FILE", help="take the gear ratio from this rig file (its first gimbal's pan axis)")
     p.add_argument("--integral-ratio", type=float, default=4.0, help="crossover / PI-zero frequency ratio (default 4)")
@@ -54,7 +55,8 @@ def _margins(args) -> int:
     if not 0 < args.phase_margin < 90:
         raise InputError(f"--phase-margin must be in (0, 90) degrees, got {args.phase_margin}")
     base = ServoAxisPlant.from_dynamixel_profile(
-        args.profile_velocity, args.gear_ratio, servo_time_constant_s=args.servo_tau_ms / 1e3,
+        args.profile_velocity, args.gear_ratio, profile_acceleration=args.profile_acceleration,
+        servo_time_constant_s=args.servo_tau_ms / 1e3,
         loop_delay_s=args.delay_ms / 1e3, rate_hz=args.rate_hz,
     )
     plant = ServoAxisPlant(
@@ -63,6 +65,7 @@ def _margins(args) -> int:
         loop_delay_s=base.loop_delay_s,
         sample_period_s=base.sample_period_s,
         max_velocity_rad_s=args.max_velocity if args.max_velocity is not None else base.max_velocity_rad_s,
+        max_acceleration_rad_s2=base.max_acceleration_rad_s2,
     )
     if args.kp is not None:
         gains = ControlGains(kp=args.kp, ki=args.ki, kd=args.kd, max_rate_rad_s=plant.max_velocity_rad_s)
@@ -86,7 +89,7 @@ def _margins(args) -> int:
         ("gains", f"kp={gains.kp:.4g} 1/s  ki={gains.ki:.4g} 1/s²  kd={gains.kd:.4g}  ({'designed' if designed else 'given'})"),
         ("plant", f"servo τ={plant.servo_time_constant_s * 1e3:.0f} ms, delay {plant.loop_delay_s * 1e3:.0f} ms + "
                   f"ZOH {plant.sample_period_s * 500:.1f} ms, {1 / plant.sample_period_s:.0f} Hz, "
-                  f"v_max {plant.max_velocity_rad_s:.3g} rad/s"),
+                  f"v_max {plant.max_velocity_rad_s:.3g} rad/s, a_max {plant.max_acceleration_rad_s2:.3g} rad/s²"),
         ("gain margin", f"{m['gain_margin_db']:.2f} dB (x{m['gain_margin']:.2f}) at {m['phase_crossover_rad_s']:.3g} rad/s"),
         ("phase margin", f"{m['phase_margin_deg']:.2f}° at crossover {m['crossover_rad_s']:.3g} rad/s ({m['crossover_hz']:.3g} Hz)"),
         ("delay margin", f"{m['delay_margin_ms']:.1f} ms"),
