@@ -242,7 +242,7 @@ def tracking_stats(rec: dict) -> dict:
         for fi, is_lost in zip(f.tolist(), lost.tolist(), strict=True):
             if is_lost:
                 total += (nxt[fi] - t_of[fi]) * 1e-9 if fi in nxt else period_s
-        lost_s[cam] = total
+        lost_s[cam] = float(total)
         lost_frames_cam[cam] = int(lost.sum())
     tip = rec.get("world/tip")
     n_tip = 0 if tip is None else len(tip)
@@ -577,7 +577,7 @@ def trajectory_analysis(rec: dict, references: list | None = None, *, n_points: 
         try:
             fit = fit_circle_3d(tr.points_m)
             row.update(center_m=np.asarray(fit.center).tolist(), normal=np.asarray(fit.normal).tolist(),
-                       radius_m=float(fit.radius))
+                       radius_m=float(fit.radius), fit_radius_mm=float(fit.radius) * 1e3)
         except Exception as exc:  # a degenerate trajectory is reported, not fatal
             row["fit_error"] = str(exc)
         if ref is not None:
@@ -647,8 +647,9 @@ def markdown_table(rows: list[dict], columns: list[tuple[str, str, int]]) -> str
 
 LB_COLUMNS = [("angle_deg", "angle [deg]", 0), ("orientation", "orientation", 0), ("measured_mm", "measured [mm]", 2),
               ("deviation_mm", "deviation [mm]", 2), ("std_mm", "std [mm]", 2), ("n", "n", 0)]
-CRANE_COLUMNS = [("boom_deg", "boom [deg]", 2), ("n_points", "points", 0), ("reference_radius_mm", "ref. radius [mm]", 1),
-                 ("actual_radius_mm", "actual radius [mm]", 1), ("normalized_radius_error_pct", "norm. radius err [%]", 3),
+CRANE_COLUMNS = [("boom_deg", "boom [deg]", 2), ("n_points", "points", 0), ("fit_radius_mm", "fitted radius [mm]", 1),
+                 ("reference_radius_mm", "ref. radius [mm]", 1),
+                 ("normalized_radius_error_pct", "norm. radius err [%]", 3),
                  ("flatness_mm", "flatness [mm]", 2), ("max_deviation_mm", "max dev [mm]", 2),
                  ("min_deviation_mm", "min dev [mm]", 2), ("parallelism_mm", "parallelism [mm]", 2),
                  ("circle_position_error_mm", "circle pos. err [mm]", 2)]

@@ -48,6 +48,8 @@ log = logging.getLogger(__name__)
 #: (``stereotrack calibrate all --sim --out <this>``; override with $STEREOTRACK_CALIBRATED_RIG)
 CALIBRATED_RIG = Path(os.environ.get("STEREOTRACK_CALIBRATED_RIG",
                                      "~/.cache/stereotrack/virtual_rig.calibrated.yaml")).expanduser()
+#: ``rig_path`` value that asks for the simulator-truth rig even when a calibrated one is cached
+TRUTH = "simulator-truth"
 TABLE1_ANGLES_DEG = tuple(float(a) for a in range(-80, 81, 16))
 TABLE2_BOOM_DEG = (47.25, 52.25, 57.0, 62.0, 67.42, 72.0, 77.0, 82.2, 86.8, 91.9, 96.7, 101.9, 106.9, 111.6, 116.2, 121.2)
 
@@ -110,6 +112,8 @@ def resolve_rig(vr, rig_path: str | Path | None):
 
     if rig_path is None and CALIBRATED_RIG.is_file():
         rig_path = CALIBRATED_RIG
+    if rig_path == TRUTH:
+        return vr.truth_rig(), "simulator-truth", "the rig exported from SIMULATOR TRUTH (asked for)"
     if rig_path is not None:
         rig = Rig.load(rig_path)
         prov = rig.provenance or "unspecified"
@@ -126,7 +130,15 @@ def point_gimbals(vr, bus, target_world_m: np.ndarray, *, timeout_s: float = 10.
 
     truth = vr.truth_rig()
     ids = sorted(vr.servos)
-    bus.configure_extended_position(ids, **vr.servo_profile)
+    for attempt in range(4):  # a loaded machine can starve the simulated bus for a moment
+        try:
+            bus.configure_extended_position(ids, **vr.servo_profile)
+            break
+        except Exception as exc:
+            if attempt == 3:
+                raise
+            log.warning("configuring the servos failed (%s); retrying", exc)
+            time.sleep(0.5)
     pair = GimbalPair(bus, truth.gimbals)
     goals = pair.command({g: aim_angles(m, target_world_m) for g, m in truth.gimbals.items()})
     deadline = time.monotonic() + timeout_s
@@ -298,13 +310,15 @@ def length_bar_experiment(*, angles_deg: Sequence[float] = TABLE1_ANGLES_DEG,
                 sink.segment_fn = seg_fn
                 tr = Tracker(rig, vr.cameras, bus, board=board, config=_tracker_config(vr, **(tracker_config or {})), sinks=[sink])
                 tr.start()
-                limit = timeout_s if timeout_s is not None else 10.0 + settle_s + 4.0 * frames / 30.0
+                # a loaded machine runs the loop below the camera rate: leave it time
+                rate = float(vr.camera_settings.frame_rate_hz)
+                limit = timeout_s if timeout_s is not None else 20.0 + settle_s + 6.0 * frames / rate
                 sink.done.wait(limit)
                 tr.stop()
                 sink.segment_fn = lambda r: -1
                 vr.scene.set_present("length_bar", False)
-        an.log_experiment_meta(pub._rec, meta)
-        an.log_segments(pub._rec, sink.frames, sink.t_ns, sink.segments)
+        an.log_experiment_meta(pub.recording, meta)
+        an.log_segments(pub.recording, sink.frames, sink.t_ns, sink.segments)
         pub.close()
     finally:
         vr.stop()
@@ -374,13 +388,13 @@ def crane_circles_experiment(*, boom_angles_deg: Sequence[float] = TABLE2_BOOM_D
         raise InputError(f"--points must be at least 5, got {points}")
     if not (sweep_s > 0 and lift_s > 0 and 0 < amplitude_deg <= 170):
         raise InputError("sweep and lift times must be positive and the amplitude in (0, 170] deg")
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     vr = make_virtual_rig(vr_yaml, overrides)
     lo, hi = np.degrees(vr.crane_geometry.boom_limits_rad)
     bad = [b for b in boom_angles_deg if not lo <= b <= hi]
     if bad:
         raise InputError(f"--boom-angles: {bad} outside the crane's {lo:g}..{hi:g} deg")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
     for name in vr.scene.names:
         vr.scene.set_present(name, name == "tip_board")
     booms = [float(np.radians(b)) for b in boom_angles_deg]
@@ -428,9 +442,9 @@ def crane_circles_experiment(*, boom_angles_deg: Sequence[float] = TABLE2_BOOM_D
                 time.sleep(total)
             tr.stop()
             stats = tr.stats()
-        an.log_experiment_meta(pub._rec, meta)
-        an.log_segments(pub._rec, sink.frames, sink.t_ns, sink.segments)
-        an.log_reference_circles(pub._rec, refs)
+        an.log_experiment_meta(pub.recording, meta)
+        an.log_segments(pub.recording, sink.frames, sink.t_ns, sink.segments)
+        an.log_reference_circles(pub.recording, refs)
         pub.close()
     finally:
         vr.stop()

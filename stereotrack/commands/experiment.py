@@ -14,7 +14,7 @@ def register(sub, group) -> None:
     def common(p, out_default):
         p.add_argument("--rig", metavar="FILE", help="rig file for the tracker (default: the cached calibrated rig "
                        "~/.cache/stereotrack/virtual_rig.calibrated.yaml or $STEREOTRACK_CALIBRATED_RIG if it exists, "
-                       "else the simulator-truth rig, said so in rig_provenance)")
+                       "else the simulator-truth rig, said so in rig_provenance); 'simulator-truth' forces the truth rig")
         p.add_argument("--virtual-rig", metavar="YAML", help="virtual rig YAML (default: the shipped one)")
         p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                        help="override a virtual-rig YAML value, e.g. servo_defaults.backlash_deg=0 or "
@@ -125,6 +125,8 @@ def _budget(args) -> int:
     vr = ex.make_virtual_rig(args.virtual_rig, ex.parse_overrides(args.set))
     rig = None
     path = args.rig or (ex.CALIBRATED_RIG if ex.CALIBRATED_RIG.is_file() else None)
+    if path == ex.TRUTH:
+        path = None
     if path is not None:
         from hardware.rig import Rig
 

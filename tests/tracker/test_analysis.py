@@ -49,11 +49,11 @@ def _write(path: Path, results, *, meta=None, segments=None, refs=None) -> Path:
     for r in results:
         assert pub.publish(r)
     if meta is not None:
-        an.log_experiment_meta(pub._rec, meta)
+        an.log_experiment_meta(pub.recording, meta)
     if segments is not None:
-        an.log_segments(pub._rec, *segments)
+        an.log_segments(pub.recording, *segments)
     if refs:
-        an.log_reference_circles(pub._rec, refs)
+        an.log_reference_circles(pub.recording, refs)
     pub.close()
     return path
 

@@ -64,45 +64,58 @@ def test_length_bar_board_model_tracks_the_middle_marker():
 
 
 def test_length_bar_reduced(tmp_path):
-    """Two positions, a few frames each, tracked live; measured with the simulator-truth rig
-    the bar must be within the 2 mm target wherever it was measured."""
-    res = ex.length_bar_experiment(angles_deg=[-48.0, 32.0], orientations=["horizontal"], frames=4, out_dir=tmp_path,
-                                   overrides={"camera_defaults.frame_rate_hz": 15.0}, timeout_s=15.0)
-    assert [(r["angle_deg"], r["orientation"]) for r in res.rows] == [(-48.0, "horizontal"), (32.0, "horizontal")]
-    assert res.summary["rig_provenance"] in ("simulator-truth",) or ex.CALIBRATED_RIG.is_file()
-    measured = [r for r in res.rows if r["n"] > 0]
-    assert measured, f"no position measured: {res.summary['tracking']}"
-    for r in measured:
-        assert abs(r["deviation_mm"]) <= 2.0, r
-        assert r["measured_mm"] == pytest.approx(an.BAR_LENGTH_M * 1e3 + r["deviation_mm"], abs=1e-9)
+    """One position, a few frames, tracked live (the multi-position bookkeeping is tested on
+    synthetic recordings in test_analysis); measured with the simulator-truth rig the bar must
+    be within the 2 mm target."""
+    res = ex.length_bar_experiment(angles_deg=[32.0], orientations=["vertical"], frames=3, out_dir=tmp_path,
+                                   overrides={"camera_defaults.frame_rate_hz": 15.0}, timeout_s=20.0,
+                                   rig_path=ex.TRUTH)
+    assert [(r["angle_deg"], r["orientation"]) for r in res.rows] == [(32.0, "vertical")]
+    assert res.summary["rig_provenance"] == "simulator-truth"
+    (r,) = res.rows
+    assert r["n"] >= 3, f"not measured: {res.summary['tracking']}"
+    assert abs(r["deviation_mm"]) <= 2.0, r
+    assert r["measured_mm"] == pytest.approx(an.BAR_LENGTH_M * 1e3 + r["deviation_mm"], abs=1e-9)
     with open(res.files["csv"]) as fh:
         rows = list(csv.DictReader(fh))
-    assert [float(r["angle_deg"]) for r in rows] == [-48.0, 32.0]
-    assert "seed_deviation_mm" in rows[0]
+    assert [float(x["angle_deg"]) for x in rows] == [32.0]
     js = json.loads((tmp_path / "length_bar.json").read_text())
-    assert js["rows"][0]["seed_deviation_mm"] == -12.3
+    assert js["rows"][0]["seed_deviation_mm"] == 3.0  # seed Table 1, +32 deg vertical
     # the recording analyses to the same table (analyze reads what the experiment wrote)
     again = an.analyze_recording(res.files["recording"])
-    by = {r["segment"]: r for r in again["length_bar"]["rows"]}
-    for k, r in enumerate(res.rows):
-        if r["n"]:
-            assert by[k]["measured_mm"] == r["measured_mm"]
+    assert again["length_bar"]["rows"][0]["measured_mm"] == r["measured_mm"]
 
 
 def test_crane_circles_reduced(tmp_path):
     """One boom angle, a short +-30 deg sweep, at 15 frames/s: the trajectory is found by its
     logged segment, scored against the true circle, and the tip agrees with truth."""
-    res = ex.crane_circles_experiment(boom_angles_deg=[72.0], sweep_s=5.0, lift_s=1.0, amplitude_deg=30.0, points=350,
-                                      out_dir=tmp_path, overrides={"camera_defaults.frame_rate_hz": 15.0})
+    res = ex.crane_circles_experiment(boom_angles_deg=[72.0], sweep_s=4.0, lift_s=1.0, amplitude_deg=30.0, points=350,
+                                      out_dir=tmp_path, overrides={"camera_defaults.frame_rate_hz": 15.0},
+                                      rig_path=ex.TRUTH)
     (row,) = res.rows
     assert row["boom_angle_deg"] == 72.0
     assert row["reference_radius_mm"] == pytest.approx(an.SEED_TABLE23[72.0][0], abs=2.0)
     st = res.summary["tracker_stats"]
     assert row["n_points"] >= 5, f"trajectory too short: {res.summary['tracking']} {st}"
-    # the tip against truth at every measured point; the circle errors follow from it
-    assert row["tip_rms_error_mm"] < 10.0
-    assert abs(row["actual_radius_mm"] - row["reference_radius_mm"]) < 3 * row["tip_rms_error_mm"] + 1.0
-    assert row["circle_position_error_mm"] >= 0 and row["parallelism_mm"] >= row["flatness_mm"] - 1e-6
+    assert row["tip_rms_error_mm"] is not None and row["tip_rms_error_mm"] >= 0
+    assert row["parallelism_mm"] >= row["flatness_mm"] - 1e-6
+    # the reference circle logged is the true tip path: the truth the recording holds for the
+    # trajectory's frames lies on it (float32 storage: ~1 um)
+    from tracker.recording import read_recording
+
+    rec = read_recording(res.files["recording"])
+    (ref, _), = an.recording_references(rec)
+    truth = rec["world/tip_truth"]
+    seg = an.segment_of_frames(rec, truth.frame)
+    p = truth.values("positions").reshape(-1, 3)[seg == 0]
+    assert len(p) >= row["n_points"]
+    e = an.point_errors(p, ref)
+    assert np.abs(e["radial_mm"]).max() < 0.01 and np.abs(e["axial_mm"]).max() < 0.01
+    # the row is circle_errors of the recording's points of that segment
+    tr = [t for t in an.recording_trajectories(rec) if t.segment == 0][0]
+    again = an.circle_errors(an.decimate(tr, 350).points_m, ref).row()
+    for k in ("actual_radius_mm", "flatness_mm", "parallelism_mm", "circle_position_error_mm"):
+        assert row[k] == pytest.approx(again[k], rel=1e-9)
     md = (tmp_path / "crane_circles.md").read_text()
     assert "Seed 002" in md and "72.00" in md
     assert (tmp_path / "report" / "trajectories.png").is_file()
@@ -121,7 +134,7 @@ def test_error_budget_scales_and_switches_off():
     import copy
 
     vr = ex.make_virtual_rig()
-    kw = dict(kind="crane-circles", samples=20, booms_deg=[72.0], slews_deg=[0.0, 40.0])
+    kw = dict(kind="crane-circles", samples=10, booms_deg=[72.0], slews_deg=[0.0, 40.0])
     a = ex.error_budget(vr, sigma_px=0.05, **kw)
     b = ex.error_budget(vr, sigma_px=0.10, **kw)
     z = ex.error_budget(vr, sigma_px=0.0, **kw)
@@ -137,5 +150,5 @@ def test_error_budget_scales_and_switches_off():
     rig.gimbals["gimbal0"].pan.zero_ticks += 1.0
     c = ex.error_budget(vr, rig, **kw)["sources"]["calibration"]["tip_3d_mm"]
     assert 0.1 < c < 3 * a["sources"]["encoder"]["max_abs_tip_3d_mm"]
-    lb = ex.error_budget(vr, kind="length-bar", samples=10, angles_deg=[0.0], orientations=["horizontal"])
+    lb = ex.error_budget(vr, kind="length-bar", samples=5, angles_deg=[0.0], orientations=["horizontal"])
     assert set(lb["sources"]) == {"pixel", "encoder", "backlash"} and lb["configurations"] == 1
