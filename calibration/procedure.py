@@ -514,7 +514,12 @@ def summarize(res: ProcedureResult) -> dict:
 
 def score_against_truth(rig: Rig, truth: Rig, *, span_deg=(25.0, 20.0), n=5) -> dict:
     """Recovered-versus-true errors (the ``--json`` fields of ``calibrate all --sim``)."""
-    from calibration.scoring import axis_errors, camera_pose_errors, crane_frame_error_mm
+    from calibration.scoring import (
+        axis_errors,
+        camera_pose_errors,
+        crane_frame_error_mm,
+        ray_errors,
+    )
 
     out = {"axis_direction_error_deg": 0.0, "axis_point_error_mm": 0.0, "encoder_zero_error_deg": 0.0,
            "base_position_error_mm": 0.0, "base_rotation_error_deg": 0.0, "per_gimbal": {}}
@@ -528,12 +533,15 @@ def score_against_truth(rig: Rig, truth: Rig, *, span_deg=(25.0, 20.0), n=5) -> 
                           for b in np.linspace(-span_deg[1], span_deg[1], n)])
         ae = axis_errors(est, tr, ticks)
         pe = camera_pose_errors(est, tr, ticks)
-        out["per_gimbal"][name] = {**ae, **{f"camera_{k}": v for k, v in pe.items()}}
+        re = ray_errors(est, rig.cameras[est.camera], tr, truth.cameras[tr.camera], ticks)
+        out["per_gimbal"][name] = {**ae, **{f"camera_{k}": v for k, v in pe.items()}, **re}
         out["axis_direction_error_deg"] = max(out["axis_direction_error_deg"], ae["pan_direction_deg"], ae["tilt_direction_deg"])
         out["axis_point_error_mm"] = max(out["axis_point_error_mm"], ae["pan_point_mm"], ae["tilt_point_mm"])
         out["encoder_zero_error_deg"] = max(out["encoder_zero_error_deg"], pe["pan_zero_deg"], pe["tilt_zero_deg"])
         out["base_position_error_mm"] = max(out["base_position_error_mm"], pe["position_mm"])
-        out["base_rotation_error_deg"] = max(out["base_rotation_error_deg"], pe["rotation_deg"])
+        # pointing of the same pixels (the camera frame alone trades against the principal point)
+        out["base_rotation_error_deg"] = max(out["base_rotation_error_deg"], re["ray_deg"])
+        out["camera_frame_rotation_error_deg"] = max(out.get("camera_frame_rotation_error_deg", 0.0), pe["rotation_deg"])
     if rig.T_world_crane is not None and truth.T_world_crane is not None:
         out["crane_frame_error_mm"] = crane_frame_error_mm(rig.T_world_crane, truth.T_world_crane)
         out["crane_axis_error_deg"] = float(np.degrees(np.arccos(np.clip(

@@ -86,3 +86,24 @@ def crane_frame_error_mm(T_est: np.ndarray, T_true: np.ndarray, radius_m: float 
     pe = g @ T_est[:3, :3].T + T_est[:3, 3]
     pt = g @ T_true[:3, :3].T + T_true[:3, 3]
     return float(np.linalg.norm(pe - pt, axis=1).max() * 1e3)
+
+
+def ray_errors(est: GimbalModel, est_cam, true: GimbalModel, true_cam, ticks: np.ndarray) -> dict:
+    """Pointing error [deg]: angle between the world rays of the same pixels at the same readings.
+
+    Each rig with its own intrinsics: this is what triangulation uses. Orientation of the
+    camera frame alone trades against the principal point (a yaw of δ and a cx shift of
+    fx·δ give the same rays), so this is the physically meaningful rotation error.
+    Pixels: the image centre and 9 points over 80 % of the image.
+    """
+    w, h = true_cam.image_size
+    uv = np.array([[w * a, h * b] for a in (0.1, 0.5, 0.9) for b in (0.1, 0.5, 0.9)])
+    worst = 0.0
+    for tp, tt in np.atleast_2d(ticks):
+        Te = est.T_world_cam(*est.angles_from_ticks(tp, tt))
+        Tt = true.T_world_cam(*true.angles_from_ticks(tp, tt))
+        re = est_cam.unproject(uv) @ Te[:3, :3].T
+        rt = true_cam.unproject(uv) @ Tt[:3, :3].T
+        ang = np.degrees(np.arccos(np.clip(np.sum(re * rt, 1), -1, 1)))
+        worst = max(worst, float(ang.max()))
+    return {"ray_deg": worst}

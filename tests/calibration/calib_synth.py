@@ -98,7 +98,7 @@ def axis_views(cam: CameraModel, model: GimbalModel, geo: PatternGeometry, T_gim
     return views
 
 
-def cross_geometry(arm_m: float = 1.0, marker_m: float = 0.1, first_id: int = 200) -> PatternGeometry:
+def cross_geometry(arm_m: float = 1.5, marker_m: float = 0.15, first_id: int = 200) -> PatternGeometry:
     """A 3D cross: markers along three perpendicular arms on vertical and horizontal faces (world frame)."""
     corners = {}
     k = first_id

@@ -8,7 +8,7 @@ from calibration.axes import estimate_axes
 from calibration.bundle import to_camera_home_base
 from calibration.extrinsics import estimate_extrinsics
 from calibration.refine import GimbalData, joint_refine, point_uncertainty, workspace_grid
-from calibration.scoring import axis_errors, camera_pose_errors
+from calibration.scoring import axis_errors, camera_pose_errors, ray_errors
 from vision.gimbal import AxisModel, GimbalModel
 
 TARGETS = [(0.0, 0.0, 0.4), (0.6, 0.0, 0.2), (-0.6, 0.3, 0.5), (0.3, -0.3, 0.8), (-0.3, 0.4, 0.1)]
@@ -46,12 +46,14 @@ def test_joint_refinement_recovers_everything(rig):
     for c, cam in enumerate(cams):
         assert abs(res.cameras[c].fx / cam.fx - 1) < 1e-3
         assert abs(res.cameras[c].fy / cam.fy - 1) < 1e-3
-    for g, truth in zip(res.gimbals, truths, strict=True):
+    for c, (g, truth) in enumerate(zip(res.gimbals, truths, strict=True)):
         e = axis_errors(g, truth, _ticks(truth))
         assert max(e["pan_direction_deg"], e["tilt_direction_deg"]) < 0.02
         assert max(e["pan_point_mm"], e["tilt_point_mm"]) < 0.5
         p = camera_pose_errors(g, truth, _ticks(truth))
-        assert p["position_mm"] < 1.0 and p["rotation_deg"] < 0.01
+        assert p["position_mm"] < 1.0
+        # pointing of the same pixels in the world (camera-frame orientation alone trades against cx, cy)
+        assert ray_errors(g, res.cameras[c], truth, cams[c], _ticks(truth))["ray_deg"] < 0.01
     assert res.solution.rms_px < 0.35
     for bk in res.backlash_rad:
         np.testing.assert_allclose(bk, np.radians([0.03, 0.03]), atol=np.radians(0.005))
