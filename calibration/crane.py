@@ -5,9 +5,10 @@ its vertical slewing axis) and while the boom lifts (rotation about the horizont
 A 3D circle is fitted to each trajectory (:func:`vision.fit.fit_circle_3d`, robust):
 
 - crane z = the slewing circle's normal, oriented up (the world z of the cross is up);
-- crane y = the lift circle's normal made perpendicular to z; the lift is recorded at the
-  crane's slew home, so crane x = y × z is the boom's horizontal direction at slew 0 (the
-  sign of y is chosen so that x points from the slewing axis towards the boom);
+- crane x = the boom's horizontal direction at slew 0 (the lift is recorded at the crane's
+  slew home): the vertical plane through the slewing axis that best contains the lift
+  trajectory (its normal is the lift axis direction y; the free normal of the lift circle is
+  only reported, as the angle between the two circle normals);
 - origin: on the slewing axis, either where it meets the floor plane ``z_world = floor_z_m``
   (``origin="floor"``, the rig-file convention) or at the foot of the perpendicular from the
   lift circle's centre (``origin="pivot"``, the seed's Fig. 9 construction).
@@ -89,13 +90,17 @@ def estimate_crane_frame(slew_points_m: np.ndarray, lift_points_m: np.ndarray, *
         if arc < min_arc_deg:
             raise EstimationError(f"crane {name} rotation covers only {arc:.1f} deg of arc; need >= {min_arc_deg:g} deg")
     z = cs.normal * (1 if cs.normal @ np.asarray(up) >= 0 else -1)
-    y = cl.normal - z * (z @ cl.normal)
-    y /= np.linalg.norm(y)
-    x = np.cross(y, z)
-    # boom direction: from the slewing axis towards the lift trajectory
-    rad = lift_points_m.mean(0) - cs.center
-    if rad @ x < 0:
-        x, y = -x, -y
+    # x: the boom's horizontal direction. The lift plane contains the slewing axis, so fit that
+    # plane through the axis (one angle, lever arm = the tip radius) rather than trusting the
+    # lift circle's free normal, which tilts with small biases of the tip points along the arc.
+    d = lift_points_m - cs.center
+    dh = d - np.outer(d @ z, z)
+    x = np.linalg.svd(dh, full_matrices=False)[2][0]
+    x = x - z * (z @ x)
+    x /= np.linalg.norm(x)
+    if np.mean(dh @ x) < 0:
+        x = -x
+    y = np.cross(z, x)
     if origin == "floor":
         if abs(z[2]) < 1e-6:
             raise EstimationError("crane slewing axis is horizontal: cannot intersect it with the floor plane")

@@ -138,19 +138,20 @@ def plot_extrinsics_crane(res, path: Path) -> Path:
     return path
 
 
-def uncertainty_map(res, path: Path, *, step_m: float = 0.3, height_m: float = 3.3) -> tuple[Path, dict]:
+def uncertainty_map(res, path: Path, *, step_m: float = 0.3, height_m: float = 3.3,
+                    sigma_px: float = 0.25) -> tuple[Path, dict]:
     """Heat map of the predicted 3D sigma over the crane's working annulus at tip height."""
     from calibration.refine import point_uncertainty, workspace_grid
 
     plt = _plt()
     pts, xs, mask = workspace_grid(res.rig.T_world_crane, step_m=step_m, height_m=height_m)
-    u = point_uncertainty(res.refine, pts)
+    u = point_uncertainty(res.refine, pts, sigma_px=sigma_px)
     grid = np.full(mask.shape, np.nan)
     gp = np.full(mask.shape, np.nan)
     grid[mask] = u.sigma_mm
     gp[mask] = u.sigma_params_mm
     fig, axs = plt.subplots(1, 2, figsize=(13, 5.5))
-    for ax, g, title in ((axs[0], grid, "total (calibration + 0.2 px corners + encoder quantisation)"),
+    for ax, g, title in ((axs[0], grid, f"total (calibration + {sigma_px:g} px tracked corners + encoder quantisation)"),
                          (axs[1], gp, "calibration parameters only")):
         im = ax.imshow(g, origin="lower", extent=[xs[0], xs[-1], xs[0], xs[-1]], cmap="viridis")
         fig.colorbar(im, ax=ax, label="sqrt(trace cov) [mm]")
@@ -166,7 +167,7 @@ def uncertainty_map(res, path: Path, *, step_m: float = 0.3, height_m: float = 3
              "sigma_mm_max": float(np.nanmax(u.sigma_mm[v])) if v.any() else None,
              "sigma_params_mm_median": float(np.nanmedian(u.sigma_params_mm[v])) if v.any() else None,
              "sigma_params_mm_max": float(np.nanmax(u.sigma_params_mm[v])) if v.any() else None,
-             "n_points": int(v.sum())}
+             "n_points": int(v.sum()), "sigma_px_assumed": sigma_px}
     return path, stats
 
 
