@@ -221,6 +221,20 @@ class RecordingReader:
     def image_entities(self) -> list[str]:
         return [e for e in self.entities() if _is_image_entity(e)]
 
+    def image_counts(self) -> dict[str, int]:
+        """Rows of every encoded-image entity, without transferring the JPEG blobs (the query
+        projects one small column)."""
+        out = {}
+        for f in self.schema():
+            meta = f.metadata or {}
+            if meta.get(b"rerun:kind") != b"data" or not f.name.endswith("EncodedImage:media_type"):
+                continue
+            entity = meta[b"rerun:entity_path"].decode().lstrip("/")
+            df = self.dataset.filter_contents([f"/{entity}"]).reader(index=FRAME)
+            col = df.select(f.name).to_arrow_table().column(0)
+            out[entity] = int(len(col) - col.null_count)
+        return out
+
     def table(self, index: str | None = FRAME, contents: Sequence[str] | str | None = DEFAULT_CONTENTS):
         """The pyarrow table of the dataframe query over ``index`` (None = static data only).
         ``contents``: rerun entity-path filter expressions, None = everything,
@@ -288,12 +302,12 @@ def summarize(path: str | Path) -> dict:
     path = _check_path(path)
     with RecordingReader(path) as r:
         rec = r.read(contents=NO_IMAGES)
-        img_entities = r.image_entities()
-        img = r.read(contents=[f"/{e}" for e in img_entities]) if img_entities else {}
+        images = r.image_counts()
+        r_entities = r.entities()
     frames = np.concatenate([e.frame for e in rec.values() if not e.static] or [np.zeros(0, np.int64)])
     times = np.concatenate([e.capture_time_ns for e in rec.values() if not e.static and len(e.capture_time_ns)] or [np.zeros(0, np.int64)])
     times = times[times != np.iinfo(np.int64).min]
-    ents = sorted({e.entity for e in list(rec.values()) + list(img.values())})
+    ents = sorted(set(r_entities))
     tip = rec.get("world/tip")
     out = {
         "path": str(path),
@@ -305,7 +319,7 @@ def summarize(path: str | Path) -> dict:
         "capture_time_ns": [int(times.min()), int(times.max())] if len(times) else None,
         "duration_s": float((times.max() - times.min()) / 1e9) if len(times) else 0.0,
         "tip_samples": len(tip) if tip is not None else 0,
-        "images": {e.entity: len(e) for e in img.values() if "blob" in e.components},
+        "images": images,
     }
     return out
 
