@@ -208,7 +208,9 @@ class RecordingReader:
         for f in self.schema():
             meta = f.metadata or {}
             if meta.get(b"rerun:kind") == b"data":
-                out.add(meta[b"rerun:entity_path"].decode().lstrip("/"))
+                e = meta[b"rerun:entity_path"].decode().lstrip("/")
+                if not e.startswith("__"):  # rerun's own, e.g. __properties
+                    out.add(e)
         return sorted(out)
 
     def _filter(self, contents):
