@@ -562,16 +562,49 @@ def point_errors(p_m: np.ndarray, ref: ReferenceCircle) -> dict:
     return {"angle_deg": ang, "radial_mm": (np.linalg.norm(inplane, axis=1) - ref.radius_m) * 1e3, "axial_mm": ax * 1e3}
 
 
-def trajectory_analysis(rec: dict, references: list | None = None, *, n_points: int | None = None, **split_kw) -> dict:
-    """Per trajectory: fitted circle and (with a reference) the seed's geometric errors."""
+def inliers(p_m: np.ndarray, k: float = 4.0, iterations: int = 2) -> np.ndarray:
+    """Boolean mask of the points within ``k`` robust standard deviations (1.4826 MAD) of a
+    circle fitted to them, in-plane and along the normal separately (refitted on the inliers).
+    For reporting the core of a trajectory beside the seed's all-points figures."""
+    from vision.fit import fit_circle_3d
+
+    p = np.asarray(p_m, float)
+    keep = np.ones(len(p), bool)
+    for _ in range(iterations):
+        if keep.sum() < 5:
+            break
+        fit = fit_circle_3d(p[keep])
+        e = point_errors(p, ReferenceCircle(np.asarray(fit.center, float), np.asarray(fit.normal, float), float(fit.radius)))
+        new = np.ones(len(p), bool)
+        for r in (e["radial_mm"], e["axial_mm"]):
+            med = np.median(r[keep])
+            s = 1.4826 * np.median(np.abs(r[keep] - med))
+            if s > 0:
+                new &= np.abs(r - med) <= k * s
+        if np.array_equal(new, keep):
+            break
+        keep = new
+    return keep
+
+
+def trajectory_analysis(rec: dict, references: list | None = None, *, n_points: int | None = None,
+                        reject_k: float | None = None, **split_kw) -> dict:
+    """Per trajectory: fitted circle and (with a reference) the seed's geometric errors.
+
+    ``reject_k``: first leave out the points farther than ``reject_k`` robust sigmas from the
+    fitted circle (:func:`inliers`; the row says how many). None = every point (the seed)."""
     trajs = recording_trajectories(rec, **split_kw)
     refs = list(references or []) + recording_references(rec)
     rows, used = [], []
     for tr in trajs:
         tr = decimate(tr, n_points)
+        n_all = len(tr.points_m)
+        if reject_k is not None and n_all >= 5:
+            m = inliers(tr.points_m, reject_k)
+            tr = Trajectory(tr.index, tr.segment, tr.frame[m], tr.t_ns[m], tr.points_m[m], tr.boom_deg, dict(tr.labels))
         ref = match_reference(tr, refs)
         row = {"trajectory": tr.index, "segment": tr.segment, "boom_deg": tr.boom_deg, "n_points": len(tr.points_m),
-               "duration_s": float((tr.t_ns[-1] - tr.t_ns[0]) * 1e-9)}
+               "outliers_removed": n_all - len(tr.points_m), "duration_s": float((tr.t_ns[-1] - tr.t_ns[0]) * 1e-9)}
         from vision.fit import fit_circle_3d
 
         try:
@@ -593,7 +626,7 @@ def trajectory_analysis(rec: dict, references: list | None = None, *, n_points: 
 
 # ============================================================================ the whole analysis
 def analyze_recording(path: str | Path, *, reference: str | Path | None = None, bar_length_m: float | None = None,
-                      n_points: int | None = None, rec: dict | None = None) -> dict:
+                      n_points: int | None = None, reject_k: float | None = None, rec: dict | None = None) -> dict:
     """Read a recording once and run every analysis that applies. Returns a JSON-able dict
     (``tracking``, ``length_bar`` when a bar was seen, ``trajectories``) plus private
     ``_plot`` data for :func:`write_report`."""
@@ -616,7 +649,7 @@ def analyze_recording(path: str | Path, *, reference: str | Path | None = None, 
             out["length_bar"]["frames_with_both_ends"] = int(len(lb["frames"]["length_mm"]))
     refs = load_references(reference) if reference else []
     if meta.get("kind") != "length-bar":
-        ta = trajectory_analysis(rec, refs, n_points=n_points)
+        ta = trajectory_analysis(rec, refs, n_points=n_points, reject_k=reject_k)
         out["trajectories"] = ta["rows"]
         plot["trajectories"] = ta["trajectories"]
     out["_plot"] = plot

@@ -53,6 +53,8 @@ TRUTH = "simulator-truth"
 TABLE1_ANGLES_DEG = tuple(float(a) for a in range(-80, 81, 16))
 TABLE2_BOOM_DEG = (47.25, 52.25, 57.0, 62.0, 67.42, 72.0, 77.0, 82.2, 86.8, 91.9, 96.7, 101.9, 106.9, 111.6, 116.2, 121.2)
 
+#: outlier rejection of the secondary ("core") crane table [robust sigmas]
+REJECT_K = 4.0
 TARGETS = {"length_bar_abs_deviation_mm": 2.0, "normalized_radius_error_pct": 0.1, "flatness_mm": 3.0,
            "parallelism_mm": 5.0, "circle_position_error_mm": 5.0}
 
@@ -449,7 +451,11 @@ def crane_circles_experiment(*, boom_angles_deg: Sequence[float] = TABLE2_BOOM_D
     finally:
         vr.stop()
     elapsed = time.monotonic() - t_start
-    res = an.analyze_recording(rec_path, n_points=points)
+    from tracker.recording import read_recording
+
+    rec = read_recording(rec_path)
+    res = an.analyze_recording(rec_path, n_points=points, rec=rec)
+    core = an.analyze_recording(rec_path, n_points=points, rec=rec, reject_k=REJECT_K)
     report = an.write_report(res, out / "report")
     by_seg = {r["segment"]: r for r in res.get("trajectories", [])}
     err_by_seg: dict[int, list[float]] = {}
@@ -466,14 +472,28 @@ def crane_circles_experiment(*, boom_angles_deg: Sequence[float] = TABLE2_BOOM_D
         if "fit_error" in r:
             row["fit_error"] = r["fit_error"]
         rows.append(row)
-    worst = {}
-    for c in ("normalized_radius_error_pct", "flatness_mm", "parallelism_mm", "circle_position_error_mm"):
-        v = [abs(r[c]) for r in rows if r.get(c) is not None]
-        worst[c] = max(v) if v else None
+    core_by_seg = {r["segment"]: r for r in core.get("trajectories", [])}
+    rows_core = []
+    for k, b in enumerate(boom_angles_deg):
+        r = core_by_seg.get(k, {})
+        rows_core.append({"boom_angle_deg": float(b), "n_points": r.get("n_points", 0),
+                          "outliers_removed": r.get("outliers_removed", 0),
+                          **{c: r.get(c) for c in an.SEED_TABLE23_COLUMNS}})
+
+    def worst_of(rr):
+        w = {}
+        for c in ("normalized_radius_error_pct", "flatness_mm", "parallelism_mm", "circle_position_error_mm"):
+            v = [abs(r[c]) for r in rr if r.get(c) is not None]
+            w[c] = max(v) if v else None
+        return w
+
+    worst = worst_of(rows)
+    worst_core = worst_of(rows_core)
     met = {c: (worst[c] is not None and worst[c] <= TARGETS[c]) for c in worst}
     summary = {
         "experiment": "crane-circles", "rig_provenance": provenance, "note": note, "worst": worst, "targets": TARGETS,
         "target_met": met, "all_targets_met": all(met.values()), "tracking": res["tracking"],
+        "rows_without_outliers": rows_core, "outlier_rejection_k": REJECT_K, "worst_without_outliers": worst_core,
         "tracker_stats": {"frames": stats.frames, "stereo_rate_hz": stats.stereo_rate_hz,
                           "latency_ms": stats.latency_ms.get("total"), "dropped": stats.dropped,
                           "faults": stats.faults, "encoder_rate_hz": stats.encoder_rate_hz},
@@ -487,6 +507,10 @@ def crane_circles_experiment(*, boom_angles_deg: Sequence[float] = TABLE2_BOOM_D
             seed_rows.append({"boom_angle_deg": r["boom_angle_deg"], **{f"seed_{c}": s[c] for c in an.SEED_TABLE23_COLUMNS}})
     md_extra = "\nRig: " + note + ".\n\nWorst |value| vs target: " + ", ".join(
         f"{c} {an._fmt(worst[c], 3)} (target {TARGETS[c]}: {'met' if met[c] else 'NOT met'})" for c in worst) + "\n"
+    md_extra += (f"\n### Without outliers (points > {REJECT_K:g} robust sigmas from the fitted circle left out)\n\n"
+                 + an.markdown_table(rows_core, [("boom_angle_deg", "boom_angle_deg", 2), ("n_points", "n_points", 0),
+                                                 ("outliers_removed", "outliers_removed", 0)]
+                                     + [(c, c, 3 if "pct" in c else 2) for c in an.SEED_TABLE23_COLUMNS[1:]]) + "\n")
     if seed_rows:
         md_extra += "\n### Seed 002, Tables 2-3 (for comparison)\n\n" + an.markdown_table(
             seed_rows, [("boom_angle_deg", "boom_angle_deg", 2)] + [(f"seed_{c}", c, 2) for c in an.SEED_TABLE23_COLUMNS]) + "\n"

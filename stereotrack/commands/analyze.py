@@ -25,6 +25,9 @@ def register(sub, group) -> None:
     p.add_argument("--bar-length-mm", type=float, default=None,
                    help="reference length of the bar [mm] (default: from the recording, else 1124.56)")
     p.add_argument("--points", type=int, default=None, help="use about N evenly spaced points per trajectory")
+    p.add_argument("--reject-outliers", type=float, default=None, metavar="K",
+                   help="leave out trajectory points more than K robust sigmas from the fitted circle "
+                   "(default: none, as the seed)")
     p.add_argument("--report", metavar="DIR", help="write PNG figures and summary.md there")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.set_defaults(func=_analyze)
@@ -36,11 +39,13 @@ def _analyze(args) -> int:
 
     if args.bar_length_mm is not None and not args.bar_length_mm > 0:
         raise InputError(f"--bar-length-mm must be positive, got {args.bar_length_mm}")
+    if args.reject_outliers is not None and not args.reject_outliers > 0:
+        raise InputError(f"--reject-outliers must be positive, got {args.reject_outliers}")
     if args.points is not None and args.points < 5:
         raise InputError(f"--points must be at least 5, got {args.points}")
     res = an.analyze_recording(Path(args.recording), reference=args.reference,
                                bar_length_m=None if args.bar_length_mm is None else args.bar_length_mm * 1e-3,
-                               n_points=args.points)
+                               n_points=args.points, reject_k=args.reject_outliers)
     if args.report:
         res["report"] = an.write_report(res, args.report)
     out = an.public(res)

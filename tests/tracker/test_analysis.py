@@ -303,3 +303,14 @@ def test_analyze_of_a_track_recording_matches_track_json(tmp_path, capsys):
     for k in ("unpaired", "cam0", "cam1"):
         if k in tr["dropped"] and k in st["dropped"]:
             assert tr["dropped"][k] - st["dropped"][k] <= 2
+
+
+def test_inliers_drop_exactly_the_outliers():
+    ref = ReferenceCircle(np.array([0.0, -2.7, 4.0]), np.array([0.0, 0.0, 1.0]), 3.6)
+    rng = np.random.default_rng(5)
+    p = _circle(ref, np.radians(np.linspace(-60, 60, 300))) + rng.normal(0, 0.002, (300, 3))
+    bad = rng.choice(300, 6, replace=False)
+    p[bad] += rng.choice([-1, 1], (6, 1)) * np.array([0.0, 0.0, 0.04])  # 40 mm off the plane
+    m = an.inliers(p)
+    assert set(np.flatnonzero(~m)) >= set(bad)
+    assert (~m).sum() <= len(bad) + 2  # 4 sigma: ~0.01 % of the good points per component
