@@ -268,14 +268,19 @@ def capture_cross_views(cap: Capturer, g: GimbalIO, model, camera, cross: Patter
 
 
 # ---------------------------------------------------------------------- step 4
-def tip_observation(cap: Capturer, gios: list[GimbalIO], models, aim_point_world, tracked_id: int):
-    """Aim both gimbals at a predicted point, grab both frames, return the tracked marker's corners."""
+def tip_observation(cap: Capturer, gios: list[GimbalIO], models, aim_point_world, tracked_id: int,
+                    approach: int = 1):
+    """Aim both gimbals at a predicted point (every axis arriving from the ``approach`` side, so
+    the backlash is known), grab both frames, return the tracked marker's corners."""
     goals = {}
     for g, m in zip(gios, models, strict=True):
         p, t = aim_angles(m, np.asarray(aim_point_world, float))
         goals[g.pan_id] = int(m.pan.rad_to_ticks(p))
         goals[g.tilt_id] = int(m.tilt.rad_to_ticks(t))
-    ticks, t_still = cap.move(goals)
+    tpd = {}
+    for g in gios:
+        tpd[g.pan_id], tpd[g.tilt_id] = g.ticks_per_deg(0), g.ticks_per_deg(1)
+    ticks, t_still = cap.move_from_side(goals, {i: approach for i in goals}, tpd)
     out = []
     for g in gios:
         f = cap.grab(g.source, t_still)
@@ -290,7 +295,7 @@ def tip_observation(cap: Capturer, gios: list[GimbalIO], models, aim_point_world
 
 
 def capture_crane_rotation(cap: Capturer, gios, models, cams, stage, joint_values_rad, *, which: str,
-                           tracked_id: int, first_guess_world) -> tuple[list[StereoTipObservation], np.ndarray]:
+                           tracked_id: int, first_guess_world, backlash_rad=None) -> tuple[list[StereoTipObservation], np.ndarray]:
     """Stop-and-go capture of the tip marker over crane joint values; returns observations + points.
 
     The corners of the tracked marker are triangulated one by one and averaged: the 3D centroid
@@ -307,7 +312,7 @@ def capture_crane_rotation(cap: Capturer, gios, models, cams, stage, joint_value
             continue
         tk = [(ticks[g.pan_id], ticks[g.tilt_id]) for g in gios]
         o4 = [StereoTipObservation(corners[0][k], corners[1][k], tk[0], tk[1]) for k in range(4)]
-        X, _ = triangulate_tip(cams, models, o4)
+        X, _ = triangulate_tip(cams, models, o4, backlash_rad=backlash_rad, approach=1)
         if not np.all(np.isfinite(X)):
             continue
         c = X.mean(0)

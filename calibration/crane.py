@@ -51,8 +51,13 @@ class CraneResult:
 
 
 def triangulate_tip(cams: list[CameraModel], gimbals: list[GimbalModel],
-                    obs: list[StereoTipObservation]) -> tuple[np.ndarray, np.ndarray]:
-    """World points (N, 3) and ray-miss RMS (N,) [m] of stereo tip observations (midpoint)."""
+                    obs: list[StereoTipObservation], *, backlash_rad=None,
+                    approach: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """World points (N, 3) and ray-miss RMS (N,) [m] of stereo tip observations (midpoint).
+
+    ``backlash_rad`` (per gimbal, (pan, tilt)) with ``approach`` (+1/-1: every stop approached
+    from that side) corrects the encoder angles as the bundle does: θ − approach · b / 2.
+    """
     if not obs:
         return np.zeros((0, 3)), np.zeros(0)
     centres, dirs = [], []
@@ -60,6 +65,9 @@ def triangulate_tip(cams: list[CameraModel], gimbals: list[GimbalModel],
         uv = np.array([o.uv0_px if c == 0 else o.uv1_px for o in obs], float)
         tk = np.array([o.ticks0 if c == 0 else o.ticks1 for o in obs], float)
         th_p, th_t = g.angles_from_ticks(tk[:, 0], tk[:, 1])
+        if backlash_rad is not None and approach:
+            th_p = th_p - approach * backlash_rad[c][0] / 2
+            th_t = th_t - approach * backlash_rad[c][1] / 2
         T = g.T_world_cam(th_p, th_t)
         rays = cam.unproject(uv)
         dirs.append(np.einsum("nij,nj->ni", T[:, :3, :3], rays))

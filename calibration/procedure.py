@@ -182,7 +182,7 @@ class CalibrationSession:
 
     def __init__(self, bus, sources: dict[str, object], stage, *, settings: ProcedureSettings | None = None,
                  initial: Rig | None = None, show_progress: bool = True, seed: int = 0, log=None,
-                 baudrate: int = 1_000_000, closer=None):
+                 baudrate: int = 1_000_000, closer=None, initial_extra: dict | None = None):
         from tqdm import tqdm
 
         self.s = settings or ProcedureSettings()
@@ -222,6 +222,10 @@ class CalibrationSession:
         self.models: list[GimbalModel] = []  # camera-home base
         if initial is not None:
             self.models = [to_camera_home_base(initial.gimbals[n]) for n in self.gimbal_names]
+        self._initial_backlash = {}
+        if initial_extra:
+            for n, bl in (initial_extra.get("backlash_rad") or {}).items():
+                self._initial_backlash[n] = np.asarray(bl, float)
         self.crane: CraneResult | None = None
         self.T_world_crane = None if initial is None else initial.T_world_crane
         self.stereo_obs: dict = {}
@@ -425,7 +429,7 @@ class CalibrationSession:
                 self.stage.crane_to("slew", 0.0)
                 o, pts = capture_crane_rotation(self.cap, self.gios, self.models, self.cams, self.stage,
                                                 np.radians(seg), which="slew", tracked_id=tb.tracked_id,
-                                                first_guess_world=guess)
+                                                first_guess_world=guess, backlash_rad=self.backlash)
                 so += o
                 sp_all.append(pts)
             self.stage.crane_to("slew", 0.0)
@@ -434,7 +438,7 @@ class CalibrationSession:
                 self.stage.crane_to("boom", np.radians(77.0))
                 o, pts = capture_crane_rotation(self.cap, self.gios, self.models, self.cams, self.stage,
                                                 np.radians(seg), which="boom", tracked_id=tb.tracked_id,
-                                                first_guess_world=guess)
+                                                first_guess_world=guess, backlash_rad=self.backlash)
                 lo += o
                 lp_all.append(pts)
             sp, lp = np.vstack(sp_all), np.vstack(lp_all)
@@ -445,6 +449,15 @@ class CalibrationSession:
                      f"{self.crane.slew_circle.rms_m * 1e3:.2f} / {self.crane.lift_circle.rms_m * 1e3:.2f} mm, "
                      f"axes angle {self.crane.axes_angle_deg:.3f} deg")
         self._timed("crane", run)
+
+    @property
+    def backlash(self) -> list[np.ndarray]:
+        """Backlash per gimbal (pan, tilt) [rad]: refined, else step 2, else the rig file's (none: 0)."""
+        if self.ref is not None:
+            return [np.asarray(b, float) for b in self.ref.backlash_rad]
+        if self.axes:
+            return [a.backlash_rad for a in self.axes]
+        return [self._initial_backlash.get(n, np.zeros(2)) for n in self.gimbal_names]
 
     # ------------------------------------------------------------------ outputs
     def result(self, what: str = "steps") -> ProcedureResult:
@@ -560,10 +573,32 @@ def nominal_models_from(res: ProcedureResult) -> list[GimbalModel]:
     return [to_camera_home_base(m) for m in res.rig.gimbals.values()]
 
 
+def sidecar_path(rig_path: str | Path) -> Path:
+    """``OUT.yaml`` -> ``OUT.calib.json``: what the rig file has no field for (backlash, sigmas)."""
+    p = Path(rig_path)
+    return p.with_name(p.stem + ".calib.json")
+
+
+def load_sidecar(rig_path: str | Path) -> dict:
+    import json
+
+    p = sidecar_path(rig_path)
+    return json.loads(p.read_text()) if p.is_file() else {}
+
+
 def write_outputs(res: ProcedureResult, out: str | Path, report_dir: str | Path | None = None,
-                  score: dict | None = None) -> dict:
+                  score: dict | None = None, backlash: dict | None = None) -> dict:
+    import json
+
     path = res.rig.save(out)
     files = {"rig": str(path)}
+    extra = {"backlash_rad": {k: np.asarray(v, float).tolist() for k, v in (backlash or {}).items()},
+             "summary": res.summary}
+    if res.refine is not None:
+        extra["parameter_sigma"] = res.refine.param_sigma
+    sc = sidecar_path(path)
+    sc.write_text(json.dumps(extra, indent=1, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
+    files["sidecar"] = str(sc)
     if report_dir is not None:
         from calibration.steps_report import write_report
 

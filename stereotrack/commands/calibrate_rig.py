@@ -61,6 +61,7 @@ def run(args) -> int:
     from calibration.procedure import (
         CalibrationSession,
         ProcedureSettings,
+        load_sidecar,
         score_against_truth,
         write_outputs,
     )
@@ -69,6 +70,7 @@ def run(args) -> int:
 
     t0 = time.monotonic()
     initial = Rig.load(args.rig) if args.rig else None
+    extra = load_sidecar(args.rig) if args.rig else {}
     if args.step in ("extrinsics", "crane") and initial is None:
         raise InputError(f"calibrate {args.step}: --rig IN.yaml with the earlier steps is required")
     settings = ProcedureSettings.fast() if args.fast else ProcedureSettings()
@@ -77,9 +79,10 @@ def run(args) -> int:
         if not args.camera:
             raise InputError("--port needs the cameras too: --camera cam0=SRC --camera cam1=SRC")
         sess = CalibrationSession.real(args.port, _sources(args.camera), baudrate=args.baudrate, initial=initial,
-                                       settings=settings, show_progress=show, seed=args.seed)
+                                       settings=settings, show_progress=show, seed=args.seed, initial_extra=extra)
     else:
-        sess = CalibrationSession.virtual(settings, initial=initial, show_progress=show, seed=args.seed)
+        sess = CalibrationSession.virtual(settings, initial=initial, show_progress=show, seed=args.seed,
+                                          initial_extra=extra)
     truth = None
     try:
         if args.step == "axes":
@@ -102,6 +105,7 @@ def run(args) -> int:
             sess.refine()
             sess.step4()
         res = sess.result(args.step)
+        backlash = dict(zip(sess.gimbal_names, sess.backlash, strict=True))
         if sess.vrig is not None:
             truth = sess.vrig.truth_rig()  # scoring only, after every estimate
     finally:
@@ -111,7 +115,7 @@ def run(args) -> int:
         if res.rig.T_world_crane is None:
             res.rig.T_world_crane = initial.T_world_crane
     score = score_against_truth(res.rig, truth) if truth is not None else None
-    files = write_outputs(res, args.out, args.report, score=score)
+    files = write_outputs(res, args.out, args.report, score=score, backlash=backlash)
     elapsed = time.monotonic() - t0
     if args.json:
         out = {"step": args.step, "out": files["rig"], "elapsed_s": round(elapsed, 1), **res.summary}
