@@ -88,7 +88,7 @@ def test_score_is_zero_for_the_same_physics():
     s = score_against_truth(est, truth)
     for k in ("axis_direction_error_deg", "axis_point_error_mm", "encoder_zero_error_deg",
               "base_position_error_mm", "base_rotation_error_deg", "crane_frame_error_mm", "focal_error_pct"):
-        assert s[k] < 1e-6, k
+        assert s[k] < 1e-5, k  # float round-off of unproject + arccos
     # a 0.05 deg error of one pan zero shows up as an encoder zero error, and nowhere else at home
     bad = canonical_base(cs.gimbal_in_world([-2.0, -4.0, 1.0], -25.0))
     bad.pan.zero_ticks += np.radians(0.05) / bad.pan.rad_per_tick
