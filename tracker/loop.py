@@ -95,7 +95,8 @@ class TrackerConfig:
     servo_nice : niceness of the servo thread (negative = higher priority; None: unchanged).
     backlash_rad : gear backlash at the gimbal axis (one value, or per servo id) compensated
         with a play model on the encoder angles (0: none).
-    silent_probe_s : a servo that missed a read is only probed this often until it answers.
+    silent_probe_s : a servo that missed ``silent_after_misses`` reads in a row is only probed
+        this often until it answers.
     read_retries : the bus driver's retries during the loop (None: unchanged).
     mono_sigma_m : when only one camera sees the board, its PnP pose feeds the filter with this
         measurement noise (keeps the track alive to aim the other camera); None: off.
@@ -136,6 +137,7 @@ class TrackerConfig:
     backlash_rad: float | dict = 0.0
     mono_sigma_m: float | None = 0.03
     silent_probe_s: float = 0.25
+    silent_after_misses: int = 12
     read_retries: int | None = 0
     motion_compensation: bool = True
     keep_results: int = 200_000
@@ -266,6 +268,7 @@ class Tracker:
 
         # threads and queues
         self._stop = threading.Event()
+        self._stopped = False
         self._threads: list[threading.Thread] = []
         self._pool: ThreadPoolExecutor | None = None
         self._local = threading.local()
@@ -289,6 +292,7 @@ class Tracker:
         self._servo_period_ms: deque = deque(maxlen=20_000)
         self._play_out: dict[int, float] = {}
         self._silent_probe_ns: dict[int, int] = {}
+        self._misses: dict[int, int] = {}
         self._t_start_ns: int | None = None
         self._t_stop_ns: int | None = None
         self._first_result_ns: int | None = None
@@ -389,10 +393,15 @@ class Tracker:
             log.exception("tracker thread %s failed", name)
             self._fault(f"thread_failed_{name}")
 
+    def request_stop(self) -> None:
+        """Ask the loop to end (safe from a signal handler); :meth:`run` then returns."""
+        self._stop.set()
+
     def stop(self) -> None:
         """Stop every thread, turn the torque off (config), stop the cameras. Idempotent."""
-        if self._stop.is_set():
+        if self._stopped:
             return
+        self._stopped = True
         self._stop.set()
         with self._jobs_cv:
             self._jobs_cv.notify_all()
@@ -479,8 +488,12 @@ class Tracker:
         for i in ids:
             if i in positions:
                 self._silent_probe_ns.pop(i, None)
-            elif i not in self._silent_probe_ns:
-                self._silent_probe_ns[i] = t_now
+                self._misses[i] = 0
+            else:
+                # one lost reply is noise; several in a row (~50 ms) is a silent servo
+                self._misses[i] = self._misses.get(i, 0) + 1
+                if self._misses[i] >= self.config.silent_after_misses and i not in self._silent_probe_ns:
+                    self._silent_probe_ns[i] = t_now
         t_req = getattr(sample, "t_request_ns", None)
         t_rep = getattr(sample, "t_reply_ns", None) or {}
         now = self.clock()

@@ -201,6 +201,23 @@ def _track(args) -> int:
     from hardware.rig import Rig
 
     rig_file = Rig.load(args.rig) if args.rig else None
+    # Ctrl-C: a flag and a stop request, not a KeyboardInterrupt thrown into whatever code runs
+    # (set-up, a thread join, the servo driver); a second Ctrl-C interrupts hard
+    import signal
+
+    sig = {"n": 0, "tracker": None}
+
+    def on_sigint(signum, frame):
+        sig["n"] += 1
+        if sig["n"] > 1:
+            raise KeyboardInterrupt
+        if sig["tracker"] is not None:
+            sig["tracker"].request_stop()
+
+    try:
+        old_handler = signal.signal(signal.SIGINT, on_sigint)
+    except ValueError:  # not the main thread (tests calling main() from a thread)
+        old_handler = None
     duration = args.duration if args.duration is not None else (None if real else 20.0)
     status = _Status(not args.json)
     vr = bus = pub = None
@@ -261,13 +278,17 @@ def _track(args) -> int:
                             use_roi=not args.no_roi, profile_velocity=int((vr.servo_profile if vr else {}).get("profile_velocity", 300)),
                             profile_acceleration=int((vr.servo_profile if vr else {}).get("profile_acceleration", 80)))
         tr = Tracker(rig, cameras, bus, config=cfg, sinks=[pub] if pub is not None else [], arm=arm)
+        sig["tracker"] = tr
+        if sig["n"]:
+            tr.request_stop()  # interrupted during the set-up: start and stop at once, cleanly
         tr.start()
         if vr is not None:
             vr.crane.set_motion(motion_from_dict(motion_cfg))
         try:
             tr.run(duration, status=status)
         except KeyboardInterrupt:
-            interrupted = True
+            pass
+        interrupted = sig["n"] > 0
         stats = tr.stats()
     except KeyboardInterrupt:
         interrupted = True
@@ -294,6 +315,8 @@ def _track(args) -> int:
                 log.error("closing the recording: %s", exc)
         if vr is not None:
             vr.stop()
+        if old_handler is not None:
+            signal.signal(signal.SIGINT, old_handler)
     if stats is None:
         print("stereotrack: interrupted before the tracker started", file=sys.stderr)
         if args.json:
