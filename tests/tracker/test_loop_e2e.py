@@ -239,7 +239,7 @@ def test_sigint_ends_a_run_cleanly(tmp_path):
     p = subprocess.Popen([str(exe), "track", "--duration", "60", "--json", "--record", str(rrd)],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        time.sleep(15.0)  # start-up (imports, gain design, servo set-up) and a few seconds of tracking
+        time.sleep(11.0)  # start-up (imports, gain design, servo set-up) and a few seconds of tracking
         p.send_signal(signal.SIGINT)
         out, err = p.communicate(timeout=30)
     finally:
