@@ -67,7 +67,9 @@ class TrackerConfig:
     gate_probability, max_bridge_s : innovation gate and prediction-only bridging.
     servo_rate_hz : encoder sync-read rate of the servo thread.
     encoder_smoothing_s : half-width of the local fit of the encoder angles around an exposure
-        (averages the 0.5 mrad tick quantisation down while the axes move); 0 = interpolate.
+        (averages the 0.5 mrad tick quantisation down while the axes move); 0 = interpolate
+        (the default: on the virtual rig the servo's piecewise profile motion and the loaded
+        machine's irregular sampling make the quadratic fit worse than plain interpolation).
     detect_workers : detection threads.
     use_roi : detect inside the predicted region of interest (else always the full frame).
     roi_margin_px : margin around the predicted board outline.
@@ -113,7 +115,7 @@ class TrackerConfig:
     gate_probability: float = 0.9999
     max_bridge_s: float = 1.5
     servo_rate_hz: float = 250.0
-    encoder_smoothing_s: float = 0.032
+    encoder_smoothing_s: float = 0.0
     detect_workers: int = 2
     use_roi: bool = True
     roi_margin_px: float = 40.0

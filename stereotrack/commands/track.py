@@ -31,7 +31,9 @@ and readable, the summary is printed, and the exit code is 0.
 
 --json prints one object: frames, stereo_rate_hz, latency_ms {p50, p99} (exposure -> published
 tip), dropped_frames, per-stage latency, fault counts, and on the virtual rig tip_error_mm
-{rms, max} against the truth at each pair's exposure time.
+{rms, max} against the truth at each pair's exposure time (measured tips the filter's innovation
+gate accepted; tip_error_all_mm includes the gated ones), the filtered tip's error, and the
+fraction of frames in which the true tip was inside each camera's image after acquisition.
 """
 
 
@@ -149,11 +151,17 @@ def _summary(tr, stats, *, extra: dict) -> dict:
 
 def _score_sim(tr, vr) -> dict:
     """Scoring against the simulator's truth, after the run."""
-    errs, ferrs, slew_err = [], [], []
+    errs, errs_all, ferrs, slew_err = [], [], [], []
+    t_first = None
     for r in tr.results:
         truth = vr.truth_tip_world_m(r.t_ns)
         if r.tip_world_m is not None:
-            errs.append(float(np.linalg.norm(r.tip_world_m - truth)))
+            e = float(np.linalg.norm(r.tip_world_m - truth))
+            errs_all.append(e)
+            if not r.gated:
+                errs.append(e)
+            if t_first is None:
+                t_first = r.t_ns
         if r.tip_filtered_world_m is not None:
             ferrs.append(float(np.linalg.norm(r.tip_filtered_world_m - truth)))
         if r.boom is not None and r.tip_world_m is not None:
@@ -166,10 +174,10 @@ def _score_sim(tr, vr) -> dict:
             return {"rms": None, "max": None, "p50": None, "n": 0}
         return {"rms": float(np.sqrt(np.mean(a**2))), "max": float(a.max()), "p50": float(np.median(a)), "n": int(len(a))}
 
-    # did the target stay in view? the true tip projected through each camera's TRUE pose
+    # did the target stay in view once acquired? the true tip through each camera's TRUE pose
     in_view = {}
     for cam, model in vr.true_cameras.items():
-        frames = vr.truth.frames(cam)
+        frames = [ft for ft in vr.truth.frames(cam) if t_first is not None and ft.t_true_ns >= t_first]
         if not frames:
             continue
         ok = 0
@@ -179,7 +187,8 @@ def _score_sim(tr, vr) -> dict:
             uv = model.project_world(invert_T(ft.T_world_cam), np.asarray(ft.tip_world_m)[None])
             ok += bool(model.in_image(uv)[0])
         in_view[cam] = ok / len(frames)
-    out = {"tip_error_mm": stat(errs), "tip_filtered_error_mm": stat(ferrs), "target_in_view_fraction": in_view}
+    out = {"tip_error_mm": stat(errs), "tip_error_all_mm": stat(errs_all), "tip_filtered_error_mm": stat(ferrs),
+           "target_in_view_fraction": in_view}
     if slew_err:
         out["slew_error_deg"] = {"rms": float(np.degrees(np.sqrt(np.mean(np.square(slew_err))))),
                                  "max": float(np.degrees(np.max(np.abs(slew_err))))}
