@@ -22,9 +22,11 @@ log = logging.getLogger(__name__)
 TRACK_HELP = """Track the crane tip with both gimbals and report it.
 
 Without options: the virtual rig with the crane's scripted motion (slewing +-60 deg at a boom
-angle), run for --duration seconds (default 20 on the virtual rig, until Ctrl-C on hardware).
-Until a calibrated rig file is given with --rig, the virtual rig runs with the rig file exported
-from the simulator's truth ("rig: simulator-truth" in the output).
+angle), run for --duration seconds (default 20 on the virtual rig, until Ctrl-C on hardware),
+with the calibrated rig file shipped in calibration/ (made by `stereotrack calibrate all --sim`);
+--rig truth runs with the simulator's true parameters instead ("rig: simulator-truth").
+Gear backlash is compensated with the calibration's estimate (the rig's OUT.calib.json sidecar);
+with --rig truth, the gear data-sheet value of the virtual rig's YAML.
 
 Ctrl-C (SIGINT) ends the run cleanly: the servos' torque is turned off, the recording is flushed
 and readable, the summary is printed, and the exit code is 0.
@@ -40,7 +42,10 @@ fraction of frames in which the true tip was inside each camera's image after ac
 def register(sub, group) -> None:
     p = sub.add_parser("track", help="track the crane tip (virtual rig by default)", description=TRACK_HELP,
                        formatter_class=__import__("argparse").RawDescriptionHelpFormatter)
-    p.add_argument("--rig", default=None, help="rig file (YAML); default on the virtual rig: its simulator-truth export")
+    p.add_argument("--rig", default=None,
+                   help="rig file (YAML); on the virtual rig the default is the shipped calibrated rig "
+                   "(calibration/virtual_rig_calibrated.yaml, from `stereotrack calibrate all --sim`); "
+                   "'truth' = the simulator's true parameters")
     src = p.add_mutually_exclusive_group()
     src.add_argument("--sim", action="store_true", help="run on the virtual rig (the default without --port)")
     src.add_argument("--port", default=None, help="DYNAMIXEL bus device of real hardware, e.g. /dev/ttyUSB0")
@@ -129,6 +134,25 @@ def _crane_arm_from_yaml(cfg: dict):
         return None
 
 
+def _sidecar_backlash(rig_path: Path, rig) -> dict | None:
+    """Per servo id backlash [rad] from the calibration's ``OUT.calib.json`` next to the rig file."""
+    import json
+
+    side = rig_path.with_name(rig_path.stem + ".calib.json")
+    if not side.is_file():
+        return None
+    try:
+        d = json.loads(side.read_text()).get("backlash_rad") or {}
+        out = {}
+        for g, (b_pan, b_tilt) in d.items():
+            if g in rig.gimbals:
+                out[rig.gimbals[g].pan.servo_id] = float(b_pan)
+                out[rig.gimbals[g].tilt.servo_id] = float(b_tilt)
+        return out or None
+    except (ValueError, TypeError, AttributeError) as exc:
+        raise InputError(f"{side}: backlash_rad: expected {{gimbal: [pan_rad, tilt_rad]}} ({exc})") from None
+
+
 def _summary(tr, stats, *, extra: dict) -> dict:
     lat = stats.latency_ms
     total = lat.get("total", {})
@@ -209,7 +233,16 @@ def _track(args) -> int:
         raise InputError("--camera is for real hardware (with --port); the virtual rig renders its own cameras")
     from hardware.rig import Rig
 
-    rig_file = Rig.load(args.rig) if args.rig else None
+    rig_path = None
+    if args.rig and args.rig != "truth":
+        rig_path = Path(args.rig)
+    elif args.rig is None and not real:
+        import calibration
+
+        shipped = Path(calibration.__file__).with_name("virtual_rig_calibrated.yaml")
+        rig_path = shipped if shipped.is_file() else None
+    rig_file = Rig.load(rig_path) if rig_path is not None else None
+    sidecar_backlash = _sidecar_backlash(rig_path, rig_file) if rig_path is not None else None
     # Ctrl-C: a flag and a stop request, not a KeyboardInterrupt thrown into whatever code runs
     # (set-up, a thread join, the servo driver); a second Ctrl-C interrupts hard
     import signal
@@ -253,13 +286,14 @@ def _track(args) -> int:
             vr = VirtualRig.from_yaml(args.rig_yaml or DEFAULT, frame_rate_hz=args.frame_rate)
             if rig_file is not None:
                 rig = rig_file
-                extra["rig"] = rig.provenance or str(args.rig)
+                extra["rig"] = rig.provenance or str(rig_path)
+                extra["rig_file"] = str(rig_path)
             else:
                 rig = vr.truth_rig()
                 extra["rig"] = "simulator-truth"
             if not args.json:
-                print(f"rig: {extra['rig']}" + (" (the virtual rig's true parameters; no calibration yet)"
-                                                if extra["rig"] == "simulator-truth" else f" ({args.rig})"), file=sys.stderr)
+                print(f"rig: {extra['rig']}" + (" (the virtual rig's true parameters)"
+                                                if extra["rig"] == "simulator-truth" else f" ({rig_path})"), file=sys.stderr)
             vr.start(cameras=False, motion=False)
             bus = DynamixelBus(vr.port, vr.bus_baudrate)
             bus.open()
@@ -278,12 +312,20 @@ def _track(args) -> int:
             pub = RerunPublisher(spawn=args.viewer, record_path=args.record, serve=args.serve or False)
             pub.start(rig, recording_name=f"stereotrack track ({extra['rig']})")
             cameras = {k: ImageTap(s, pub) for k, s in cameras.items()}
-        backlash_deg = args.backlash_deg
-        if backlash_deg is None:
-            backlash_deg = float((vr.config.get("servo_defaults") or {}).get("backlash_deg", 0.0)) if vr else 0.0
-        extra["backlash_compensation_deg"] = backlash_deg
+        if args.backlash_deg is not None:
+            backlash = math.radians(args.backlash_deg)
+            extra["backlash_compensation"] = f"{args.backlash_deg} deg (--backlash-deg)"
+        elif sidecar_backlash is not None:
+            backlash = sidecar_backlash
+            extra["backlash_compensation"] = {int(k): round(math.degrees(v), 5) for k, v in backlash.items()}
+        elif vr is not None and rig_file is None:
+            backlash = math.radians(float((vr.config.get("servo_defaults") or {}).get("backlash_deg", 0.0)))
+            extra["backlash_compensation"] = f"{math.degrees(backlash):.4f} deg (gear data sheet, virtual rig YAML)"
+        else:
+            backlash = 0.0
+            extra["backlash_compensation"] = "none"
         cfg = TrackerConfig(method=args.method, filter_model=args.filter, frame_period_s=1.0 / frame_rate,
-                            backlash_rad=math.radians(backlash_deg),
+                            backlash_rad=backlash,
                             use_roi=not args.no_roi, profile_velocity=int((vr.servo_profile if vr else {}).get("profile_velocity", 300)),
                             profile_acceleration=int((vr.servo_profile if vr else {}).get("profile_acceleration", 80)))
         tr = Tracker(rig, cameras, bus, config=cfg, sinks=[pub] if pub is not None else [], arm=arm)
