@@ -233,8 +233,9 @@ def workspace_grid(T_world_crane: np.ndarray | None, *, r_min_m: float = 2.7, r_
                    height_m: float = 3.3, step_m: float = 0.25) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A horizontal grid over the crane's working annulus at tip height.
 
-    Returns (points (P, 3) world, the grid's crane-frame x (nx,), y (ny,)); points outside the
-    annulus are left out of ``points`` but the mask can be rebuilt from x, y.
+    Returns (points (P, 3) in the world, the grid's crane-frame coordinates xs (n,) used for
+    both x and y, mask (n, n) of the grid cells inside the annulus, row = y, column = x);
+    ``points`` are the masked cells in row-major order.
     """
     T = np.eye(4) if T_world_crane is None else np.asarray(T_world_crane, float)
     xs = np.arange(-r_max_m, r_max_m + 1e-9, step_m)
