@@ -14,7 +14,8 @@ import time
 from vision.errors import InputError
 
 STEPS = {
-    "axes": "step 2: gimbal axes from sweeps of each axis in front of the large pattern",
+    "axes": "step 2: gimbal axes from sweeps of each axis in front of the large pattern (base poses are "
+            "left unset: run 'extrinsics' next)",
     "extrinsics": "step 3: gimbal base poses from views of the 3D calibration cross",
     "crane": "step 4: crane frame from the tip marker during a slewing and a boom-lift rotation",
     "refine": "steps 1-3 captured again and refined jointly (intrinsics, gimbals, bases) with covariance",
