@@ -248,6 +248,9 @@ def tracking_stats(rec: dict) -> dict:
     n_tip = 0 if tip is None else len(tip)
     gated = _scalar(rec, "timeseries/gated")[2]
     pub = _scalar(rec, "timeseries/publisher/dropped")[2]
+    err = _scalar(rec, "timeseries/tip_error_mm")[2]  # only when the recorder knew the truth
+    tip_err = ({"rms": float(np.sqrt(np.mean(err**2))), "p50": float(np.median(err)), "max": float(err.max()),
+                "n": int(len(err))} if len(err) else None)
     return {
         "frames": int(n),
         "duration_s": span_s,
@@ -261,6 +264,7 @@ def tracking_stats(rec: dict) -> dict:
         "lost_frames_per_camera": lost_frames_cam,
         "gated": int((gated > 0.5).sum()),
         "publisher_dropped": int(round(pub[-1])) if len(pub) else 0,
+        "tip_error_mm": tip_err,
     }
 
 
