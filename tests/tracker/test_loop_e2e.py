@@ -157,9 +157,9 @@ def _virtual_rig_run(duration_s: float, *, faults=None, motion=True):
     return vr, tr, stats, torque
 
 
-def _vr_errors(vr, tr, t_from_ns=0):
+def _vr_errors(vr, tr, t_from_ns=0, accepted_only=False):
     return np.array([np.linalg.norm(r.tip_world_m - vr.truth_tip_world_m(r.t_ns)) for r in tr.results
-                     if r.tip_world_m is not None and r.t_ns >= t_from_ns])
+                     if r.tip_world_m is not None and r.t_ns >= t_from_ns and not (accepted_only and r.gated)])
 
 
 def test_virtual_rig_short_run_is_accurate():
@@ -220,9 +220,10 @@ def test_virtual_rig_tracks_the_slewing_crane_through_faults():
 
 @pytest.mark.slow
 def test_virtual_rig_tip_accuracy_while_slewing():
-    """30 s of the scripted slew with the true rig: tip RMS against truth (target <= 2 mm)."""
+    """30 s of the scripted slew with the true rig: tip RMS against truth (target <= 2 mm), over
+    the published measurements (those the innovation gate accepted, as `stereotrack track`)."""
     vr, tr, st, torque = _virtual_rig_run(30.0)
-    err = _vr_errors(vr, tr, t_from_ns=min(r.t_ns for r in tr.results) + int(3e9))
+    err = _vr_errors(vr, tr, t_from_ns=min(r.t_ns for r in tr.results) + int(3e9), accepted_only=True)
     rms = math.sqrt(np.mean(err**2))
     assert rms < 0.002, f"tip RMS {rms * 1e3:.2f} mm, median {np.median(err) * 1e3:.2f} mm over {len(err)}"
 
