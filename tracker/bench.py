@@ -82,7 +82,7 @@ class ReplaySource:
 
 def run_bench(*, n_pairs: int = 300, clip: int = 60, workers: int = 2, method: str = "midpoint",
               modes=("roi", "full"), depth: int = 2, scene_dt_s: float = 1.0 / 100.0, progress: bool = True,
-              rig_yaml=None, readout_s: float = 0.015) -> dict:
+              rig_yaml=None, readout_s: float = 0.015, roi_margin_px: float | None = None) -> dict:
     """Run the benchmark; returns the JSON-able result (see ``stereotrack bench track``)."""
     from tqdm import tqdm
 
@@ -134,6 +134,8 @@ def run_bench(*, n_pairs: int = 300, clip: int = 60, workers: int = 2, method: s
             cfg = TrackerConfig(method=method, control=False, configure_servos=False, torque_off_on_stop=False,
                                 use_roi=(mode == "roi"), detect_workers=workers, frame_period_s=0.01,
                                 capture_queue=depth + 1)
+            if roi_margin_px is not None:
+                cfg.roi_margin_px = float(roi_margin_px)
             tr = Tracker(truth, sources, bus, config=cfg)
             tr.start()
             time.sleep(0.3)  # encoder history fills

@@ -82,6 +82,7 @@ def register(sub, group) -> None:
     q.add_argument("--workers", type=int, default=2, help="detection threads (default 2)")
     q.add_argument("--method", choices=("midpoint", "optimal"), default="midpoint")
     q.add_argument("--modes", default="roi,full", help="comma list of roi, full (default both)")
+    q.add_argument("--roi-margin", type=float, default=None, help="ROI margin around the predicted board [px] (default: the tracker's)")
     q.add_argument("--json", action="store_true")
     q.set_defaults(func=_bench)
 
@@ -423,7 +424,7 @@ def _bench(args) -> int:
     if args.frames < 10:
         raise InputError(f"--frames must be >= 10, got {args.frames}")
     res = run_bench(n_pairs=args.frames, clip=args.clip, workers=args.workers, method=args.method, modes=modes,
-                    progress=not args.json)
+                    progress=not args.json, roi_margin_px=args.roi_margin)
     if args.json:
         print_json(res)
     else:
