@@ -6,10 +6,10 @@ import sys
 import time
 from types import SimpleNamespace
 
+import calib_synth as cs
 import numpy as np
 import pytest
 
-import calib_synth as cs
 from calibration.axes import estimate_axes
 from calibration.bundle import canonical_base
 from calibration.capture import Capturer, GimbalIO, capture_axis_views
