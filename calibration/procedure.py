@@ -182,7 +182,7 @@ class CalibrationSession:
 
     def __init__(self, bus, sources: dict[str, object], stage, *, settings: ProcedureSettings | None = None,
                  initial: Rig | None = None, show_progress: bool = True, seed: int = 0, log=None,
-                 baudrate: int = 1_000_000, closer=None, initial_extra: dict | None = None):
+                 baudrate: int = 1_000_000, closer=None):
         from tqdm import tqdm
 
         self.s = settings or ProcedureSettings()
@@ -223,9 +223,9 @@ class CalibrationSession:
         if initial is not None:
             self.models = [to_camera_home_base(initial.gimbals[n]) for n in self.gimbal_names]
         self._initial_backlash = {}
-        if initial_extra:
-            for n, bl in (initial_extra.get("backlash_rad") or {}).items():
-                self._initial_backlash[n] = np.asarray(bl, float)
+        if initial is not None:
+            for n, g in initial.gimbals.items():
+                self._initial_backlash[n] = np.array([g.pan.backlash_rad, g.tilt.backlash_rad])
         self.crane: CraneResult | None = None
         self.T_world_crane = None if initial is None else initial.T_world_crane
         self.stereo_obs: dict = {}
@@ -574,26 +574,21 @@ def nominal_models_from(res: ProcedureResult) -> list[GimbalModel]:
 
 
 def sidecar_path(rig_path: str | Path) -> Path:
-    """``OUT.yaml`` -> ``OUT.calib.json``: what the rig file has no field for (backlash, sigmas)."""
+    """``OUT.yaml`` -> ``OUT.calib.json``: what the rig file has no field for (summary, parameter sigmas)."""
     p = Path(rig_path)
     return p.with_name(p.stem + ".calib.json")
-
-
-def load_sidecar(rig_path: str | Path) -> dict:
-    import json
-
-    p = sidecar_path(rig_path)
-    return json.loads(p.read_text()) if p.is_file() else {}
 
 
 def write_outputs(res: ProcedureResult, out: str | Path, report_dir: str | Path | None = None,
                   score: dict | None = None, backlash: dict | None = None) -> dict:
     import json
 
+    for name, bl in (backlash or {}).items():
+        g = res.rig.gimbals[name]
+        g.pan.backlash_rad, g.tilt.backlash_rad = (float(v) for v in np.asarray(bl, float))
     path = res.rig.save(out)
     files = {"rig": str(path)}
-    extra = {"backlash_rad": {k: np.asarray(v, float).tolist() for k, v in (backlash or {}).items()},
-             "summary": res.summary}
+    extra = {"summary": res.summary}
     if res.refine is not None:
         extra["parameter_sigma"] = res.refine.param_sigma
     sc = sidecar_path(path)

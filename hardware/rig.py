@@ -12,7 +12,7 @@ Layout (SI units; transforms are 4x4 nested lists, ``T_a_b`` maps b into a)::
         camera: cam0
         T_world_gimbal: 4x4
         M_gimbal_cam: 4x4          # camera pose at θ_pan = θ_tilt = 0
-        pan:  {servo_id, omega, q_m, zero_ticks, sign, gear_ratio, limits_rad}
+        pan:  {servo_id, omega, q_m, zero_ticks, sign, gear_ratio, limits_rad, backlash_rad}
         tilt: {...}
     T_world_crane: 4x4 or null
     boards: {NAME: {...}}          # board definitions, see vision.boards
@@ -80,6 +80,7 @@ def _axis(d: Any, where: str) -> AxisModel:
             sign=int(d.get("sign", 1)),
             gear_ratio=float(d.get("gear_ratio", 1.0)),
             limits_rad=tuple(d.get("limits_rad", (-np.pi, np.pi))),
+            backlash_rad=float(d.get("backlash_rad", 0.0)),
         )
     except (TypeError, ValueError) as exc:
         raise InputError(f"{where}: {exc}") from None

@@ -29,7 +29,6 @@ import copy
 import csv
 import json
 import logging
-import os
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -44,11 +43,7 @@ from vision.errors import InputError
 
 log = logging.getLogger(__name__)
 
-#: where a calibrated rig file of the virtual rig is looked for by default
-#: (``stereotrack calibrate all --sim --out <this>``; override with $STEREOTRACK_CALIBRATED_RIG)
-CALIBRATED_RIG = Path(os.environ.get("STEREOTRACK_CALIBRATED_RIG",
-                                     "~/.cache/stereotrack/virtual_rig.calibrated.yaml")).expanduser()
-#: ``rig_path`` value that asks for the simulator-truth rig even when a calibrated one is cached
+#: ``rig_path`` value that asks for the simulator-truth rig
 TRUTH = "simulator-truth"
 TABLE1_ANGLES_DEG = tuple(float(a) for a in range(-80, 81, 16))
 TABLE2_BOOM_DEG = (47.25, 52.25, 57.0, 62.0, 67.42, 72.0, 77.0, 82.2, 86.8, 91.9, 96.7, 101.9, 106.9, 111.6, 116.2, 121.2)
@@ -112,8 +107,6 @@ def resolve_rig(vr, rig_path: str | Path | None):
     """(Rig, provenance, note): the rig file the tracker will use (see the module docstring)."""
     from hardware.rig import Rig
 
-    if rig_path is None and CALIBRATED_RIG.is_file():
-        rig_path = CALIBRATED_RIG
     if rig_path == TRUTH:
         return vr.truth_rig(), "simulator-truth", "the rig exported from SIMULATOR TRUTH (asked for)"
     if rig_path is not None:
@@ -121,8 +114,8 @@ def resolve_rig(vr, rig_path: str | Path | None):
         prov = rig.provenance or "unspecified"
         return rig, prov, f"rig file {rig_path} (provenance: {prov})"
     rig = vr.truth_rig()
-    return rig, "simulator-truth", (f"no calibrated rig file (looked for {CALIBRATED_RIG}): using the rig exported "
-                                    "from SIMULATOR TRUTH - the numbers show the tracker, not the calibration")
+    return rig, "simulator-truth", ("no rig file given: using the rig exported from SIMULATOR TRUTH - the numbers "
+                                    "show the tracker, not the calibration")
 
 
 def point_gimbals(vr, bus, target_world_m: np.ndarray, *, timeout_s: float = 10.0) -> None:

@@ -96,7 +96,8 @@ class TrackerConfig:
         this gets no pose (the axis may have accelerated in the gap): no measurement.
     servo_nice : niceness of the servo thread (negative = higher priority; None: unchanged).
     backlash_rad : gear backlash at the gimbal axis (one value, or per servo id) compensated
-        with a play model on the encoder angles (0: none).
+        with a play model on the encoder angles; None: each axis's ``backlash_rad`` of the rig
+        file (what calibration measured); 0: none.
     silent_probe_s : a servo that missed ``silent_after_misses`` reads in a row is only probed
         this often until it answers.
     read_retries : the bus driver's retries during the loop (None: unchanged).
@@ -136,7 +137,7 @@ class TrackerConfig:
     max_encoder_rtt_s: float = 0.02
     max_interp_gap_s: float = 0.06
     servo_nice: int | None = None
-    backlash_rad: float | dict = 0.0
+    backlash_rad: float | dict | None = None
     mono_sigma_m: float | None = 0.03
     silent_probe_s: float = 0.25
     silent_after_misses: int = 12
@@ -293,6 +294,11 @@ class Tracker:
         self._servo_last_ok_ns: dict[str, int] = {}
         self._servo_period_ms: deque = deque(maxlen=20_000)
         self._play_out: dict[int, float] = {}
+        b = cfg.backlash_rad
+        axes = [a for g in rig.gimbals.values() for a in (g.pan, g.tilt)]
+        self._backlash_rad: dict[int, float] = {
+            a.servo_id: float(a.backlash_rad if b is None else b.get(a.servo_id, 0.0) if isinstance(b, dict) else b)
+            for a in axes}
         self._silent_probe_ns: dict[int, int] = {}
         self._misses: dict[int, int] = {}
         self._t_start_ns: int | None = None
@@ -505,7 +511,7 @@ class Tracker:
             st = state_from_sample(g, model, sample)
             ids = (model.pan.servo_id, model.tilt.servo_id)
             if st.ok:
-                if self.config.backlash_rad:
+                if any(self._backlash_rad.values()):
                     st = replace(st, pan_rad=self._play(ids[0], st.pan_rad), tilt_rad=self._play(ids[1], st.tilt_rad))
                 t_ns = int(st.t_ns)
                 if t_req is not None and all(i in t_rep for i in ids):
@@ -534,8 +540,7 @@ class Tracker:
         once it leaves a dead band of width ``backlash_rad`` around the output; replaying that
         play operator on the encoder stream estimates the output angle. The power-up state is
         unknown (assumed centred): the estimate is right after the first reversal."""
-        b = self.config.backlash_rad
-        half = 0.5 * float(b.get(servo_id, 0.0) if isinstance(b, dict) else b)
+        half = 0.5 * self._backlash_rad.get(servo_id, 0.0)
         out = self._play_out.get(servo_id)
         if out is None or half <= 0:
             out = theta_rad

@@ -27,6 +27,7 @@ class AxisModel:
     sign: int = 1
     gear_ratio: float = 3.0
     limits_rad: tuple[float, float] = (-np.pi, np.pi)
+    backlash_rad: float = 0.0  # total play of the gear at the axis (dead band width)
 
     def __post_init__(self) -> None:
         self.omega = np.asarray(self.omega, dtype=float).reshape(3)
@@ -43,6 +44,9 @@ class AxisModel:
         if not lo < hi:
             raise ValueError(f"limits_rad must be (low, high) with low < high, got {self.limits_rad}")
         self.limits_rad = (lo, hi)
+        self.backlash_rad = float(self.backlash_rad)
+        if not self.backlash_rad >= 0:
+            raise ValueError(f"backlash_rad must be >= 0, got {self.backlash_rad}")
 
     @property
     def rad_per_tick(self) -> float:
@@ -71,6 +75,7 @@ class AxisModel:
             "sign": int(self.sign),
             "gear_ratio": float(self.gear_ratio),
             "limits_rad": list(self.limits_rad),
+            "backlash_rad": float(self.backlash_rad),
         }
 
 

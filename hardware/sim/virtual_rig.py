@@ -197,15 +197,17 @@ class VirtualRig:
                 else:
                     zero = float(zero)
                     init_ticks = zero + sign * init_angle / rad_per_tick
+                axis_backlash_rad = float(np.deg2rad(a["backlash_deg"])) if "backlash_deg" in a else backlash_rad
                 axes[ax] = AxisModel(
                     servo_id=sid, omega=np.asarray(a["omega"], float), q_m=np.asarray(a["q_m"], float),
                     zero_ticks=float(zero), sign=sign, gear_ratio=gear,
                     limits_rad=tuple(np.deg2rad(a.get("limits_deg", [-180.0, 180.0]))),
+                    backlash_rad=axis_backlash_rad,
                 )
                 if sid in self.servos:
                     raise InputError(f"{w}.{ax}.servo_id: {sid} is used twice")
                 servos[ax] = SimServo(sid, str(a.get("model", "mx-64")), gear_ratio=gear,
-                                      backlash_rad=float(np.deg2rad(a["backlash_deg"])) if "backlash_deg" in a else backlash_rad,
+                                      backlash_rad=axis_backlash_rad,
                                       initial_position_ticks=init_ticks, history_s=history_s)
                 self.servos[sid] = servos[ax]
             home = g.get("camera_home") or {}

@@ -62,7 +62,6 @@ def run(args) -> int:
     from calibration.procedure import (
         CalibrationSession,
         ProcedureSettings,
-        load_sidecar,
         score_against_truth,
         write_outputs,
     )
@@ -71,7 +70,6 @@ def run(args) -> int:
 
     t0 = time.monotonic()
     initial = Rig.load(args.rig) if args.rig else None
-    extra = load_sidecar(args.rig) if args.rig else {}
     if args.step in ("extrinsics", "crane") and initial is None:
         raise InputError(f"calibrate {args.step}: --rig IN.yaml with the earlier steps is required")
     settings = ProcedureSettings.fast() if args.fast else ProcedureSettings()
@@ -80,10 +78,9 @@ def run(args) -> int:
         if not args.camera:
             raise InputError("--port needs the cameras too: --camera cam0=SRC --camera cam1=SRC")
         sess = CalibrationSession.real(args.port, _sources(args.camera), baudrate=args.baudrate, initial=initial,
-                                       settings=settings, show_progress=show, seed=args.seed, initial_extra=extra)
+                                       settings=settings, show_progress=show, seed=args.seed)
     else:
-        sess = CalibrationSession.virtual(settings, initial=initial, show_progress=show, seed=args.seed,
-                                          initial_extra=extra)
+        sess = CalibrationSession.virtual(settings, initial=initial, show_progress=show, seed=args.seed)
     truth = None
     try:
         if args.step == "axes":

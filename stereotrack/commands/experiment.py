@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import sys
 
+from stereotrack.defaults import virtual_rig_file
 from vision.errors import InputError
 
 
@@ -12,9 +13,9 @@ def register(sub, group) -> None:
     g = group("experiment", "seed 002's experiments on the virtual rig (length bar: Table 1; crane circles: Tables 2-3)")
 
     def common(p, out_default):
-        p.add_argument("--rig", metavar="FILE", help="rig file for the tracker (default: the cached calibrated rig "
-                       "~/.cache/stereotrack/virtual_rig.calibrated.yaml or $STEREOTRACK_CALIBRATED_RIG if it exists, "
-                       "else the simulator-truth rig, said so in rig_provenance); 'simulator-truth' forces the truth rig")
+        p.add_argument("--rig", metavar="FILE", help="rig file for the tracker (default: the shipped calibrated virtual rig, "
+                       "calibration/virtual_rig_calibrated.yaml; 'simulator-truth' or 'truth': the simulator's true "
+                       "parameters, said so in rig_provenance)")
         p.add_argument("--virtual-rig", metavar="YAML", help="virtual rig YAML (default: the shipped one)")
         p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                        help="override a virtual-rig YAML value, e.g. servo_defaults.backlash_deg=0 or "
@@ -78,7 +79,7 @@ def _length_bar(args) -> int:
     if not angles:
         raise InputError("--angles: no angle given")
     oris = [o.strip() for o in args.orientations.split(",") if o.strip()]
-    res = ex.length_bar_experiment(angles_deg=angles, orientations=oris, frames=args.frames, rig_path=args.rig,
+    res = ex.length_bar_experiment(angles_deg=angles, orientations=oris, frames=args.frames, rig_path=_rig_path(args),
                                    out_dir=args.out, vr_yaml=args.virtual_rig, overrides=ex.parse_overrides(args.set),
                                    timeout_s=args.timeout, progress=not args.json and sys.stderr.isatty(),
                                    tracker_config=_tracker_config(args))
@@ -102,7 +103,7 @@ def _crane(args) -> int:
 
     booms = ex.parse_range(args.boom_angles)
     res = ex.crane_circles_experiment(boom_angles_deg=booms, points=args.points, sweep_s=args.sweep_s, lift_s=args.lift_s,
-                                      amplitude_deg=args.amplitude_deg, rig_path=args.rig, out_dir=args.out,
+                                      amplitude_deg=args.amplitude_deg, rig_path=_rig_path(args), out_dir=args.out,
                                       vr_yaml=args.virtual_rig, overrides=ex.parse_overrides(args.set),
                                       progress=not args.json and sys.stderr.isatty(), tracker_config=_tracker_config(args))
     if args.json:
@@ -116,6 +117,12 @@ def _crane(args) -> int:
     return 0
 
 
+def _rig_path(args) -> str:
+    from tracker.experiments import TRUTH
+
+    return virtual_rig_file(args.rig) or TRUTH
+
+
 def _budget(args) -> int:
     from stereotrack.cli import print_json
     from tracker import experiments as ex
@@ -124,9 +131,7 @@ def _budget(args) -> int:
         raise InputError("--sigma-px must be >= 0 and --samples >= 1")
     vr = ex.make_virtual_rig(args.virtual_rig, ex.parse_overrides(args.set))
     rig = None
-    path = args.rig or (ex.CALIBRATED_RIG if ex.CALIBRATED_RIG.is_file() else None)
-    if path == ex.TRUTH:
-        path = None
+    path = virtual_rig_file(args.rig)
     if path is not None:
         from hardware.rig import Rig
 

@@ -25,8 +25,8 @@ Without options: the virtual rig with the crane's scripted motion (slewing +-60 
 angle), run for --duration seconds (default 20 on the virtual rig, until Ctrl-C on hardware),
 with the calibrated rig file shipped in calibration/ (made by `stereotrack calibrate all --sim`);
 --rig truth runs with the simulator's true parameters instead ("rig: simulator-truth").
-Gear backlash is compensated with the calibration's estimate (the rig's OUT.calib.json sidecar);
-with --rig truth, the gear data-sheet value of the virtual rig's YAML.
+Gear backlash is compensated with each axis's backlash_rad of the rig file (calibration measures it;
+the simulator-truth rig carries the true value).
 
 Ctrl-C (SIGINT) ends the run cleanly: the servos' torque is turned off, the recording is flushed
 and readable, the summary is printed, and the exit code is 0.
@@ -65,8 +65,8 @@ def register(sub, group) -> None:
     p.add_argument("--boom-deg", type=float, default=None, help="virtual rig: boom angle of the slewing motion [deg]")
     p.add_argument("--no-roi", action="store_true", help="always detect on the full frame")
     p.add_argument("--backlash-deg", type=float, default=None,
-                   help="gear backlash at the gimbal axes to compensate [deg] (virtual rig default: the gear data-sheet "
-                   "value of its YAML, servo_defaults.backlash_deg; hardware default 0)")
+                   help="gear backlash at the gimbal axes to compensate [deg] (default: each axis's backlash_rad "
+                   "of the rig file)")
     p.add_argument("--rig-yaml", default=None, help="virtual rig description (default: the shipped virtual_rig.yaml)")
     p.add_argument("--save-truth", default=None, metavar="DIR", help="virtual rig: save the run's truth (npz + json)")
     p.add_argument("--json", action="store_true", help="print one JSON object (and no status line)")
@@ -133,25 +133,6 @@ def _crane_arm_from_yaml(cfg: dict):
                         arm_angle_offset_rad=math.radians(float(c["arm_angle_offset_deg"])))
     except (KeyError, TypeError, ValueError):
         return None
-
-
-def _sidecar_backlash(rig_path: Path, rig) -> dict | None:
-    """Per servo id backlash [rad] from the calibration's ``OUT.calib.json`` next to the rig file."""
-    import json
-
-    side = rig_path.with_name(rig_path.stem + ".calib.json")
-    if not side.is_file():
-        return None
-    try:
-        d = json.loads(side.read_text()).get("backlash_rad") or {}
-        out = {}
-        for g, (b_pan, b_tilt) in d.items():
-            if g in rig.gimbals:
-                out[rig.gimbals[g].pan.servo_id] = float(b_pan)
-                out[rig.gimbals[g].tilt.servo_id] = float(b_tilt)
-        return out or None
-    except (ValueError, TypeError, AttributeError) as exc:
-        raise InputError(f"{side}: backlash_rad: expected {{gimbal: [pan_rad, tilt_rad]}} ({exc})") from None
 
 
 def _summary(tr, stats, *, extra: dict) -> dict:
@@ -234,16 +215,13 @@ def _track(args) -> int:
         raise InputError("--camera is for real hardware (with --port); the virtual rig renders its own cameras")
     from hardware.rig import Rig
 
-    rig_path = None
-    if args.rig and args.rig != "truth":
+    if real:
         rig_path = Path(args.rig)
-    elif args.rig is None and not real:
-        import calibration
+    else:
+        from stereotrack.defaults import virtual_rig_file
 
-        shipped = Path(calibration.__file__).with_name("virtual_rig_calibrated.yaml")
-        rig_path = shipped if shipped.is_file() else None
+        rig_path = Path(p) if (p := virtual_rig_file(args.rig)) else None
     rig_file = Rig.load(rig_path) if rig_path is not None else None
-    sidecar_backlash = _sidecar_backlash(rig_path, rig_file) if rig_path is not None else None
     # Ctrl-C: a flag and a stop request, not a KeyboardInterrupt thrown into whatever code runs
     # (set-up, a thread join, the servo driver); a second Ctrl-C interrupts hard
     import signal
@@ -316,15 +294,10 @@ def _track(args) -> int:
         if args.backlash_deg is not None:
             backlash = math.radians(args.backlash_deg)
             extra["backlash_compensation"] = f"{args.backlash_deg} deg (--backlash-deg)"
-        elif sidecar_backlash is not None:
-            backlash = sidecar_backlash
-            extra["backlash_compensation"] = {int(k): round(math.degrees(v), 5) for k, v in backlash.items()}
-        elif vr is not None and rig_file is None:
-            backlash = math.radians(float((vr.config.get("servo_defaults") or {}).get("backlash_deg", 0.0)))
-            extra["backlash_compensation"] = f"{math.degrees(backlash):.4f} deg (gear data sheet, virtual rig YAML)"
         else:
-            backlash = 0.0
-            extra["backlash_compensation"] = "none"
+            backlash = None  # each axis's backlash_rad of the rig file
+            extra["backlash_compensation"] = {a.servo_id: round(math.degrees(a.backlash_rad), 5)
+                                              for g in rig.gimbals.values() for a in (g.pan, g.tilt)}
         cfg = TrackerConfig(method=args.method, filter_model=args.filter, frame_period_s=1.0 / frame_rate,
                             backlash_rad=backlash,
                             use_roi=not args.no_roi, profile_velocity=int((vr.servo_profile if vr else {}).get("profile_velocity", 300)),
