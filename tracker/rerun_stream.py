@@ -2,7 +2,7 @@
 
 The loop calls :meth:`RerunPublisher.publish` once per stereo result; that only puts the result
 on a bounded queue (drop-newest when full, counted) and returns at once, so the loop never
-blocks on rerun. A worker thread drains the queue in batches of up to ``batch_s`` and sends each
+blocks on rerun. A worker thread drains the queue every ``batch_s`` and sends each
 entity of the batch as *columns* (``send_columns``): one rerun call per entity per batch instead
 of one ``rr.log`` per entity per frame (about 0.13 ms each, which at 100 Hz and ~30 entities would
 eat a core). Camera images are decimated (every ``image_every_n``-th call of
@@ -235,7 +235,12 @@ class RerunPublisher:
         self.match_tolerance_ns = int(match_tolerance_ns)
         self.stats = PublisherStats()
         self.url: str | None = None
-        self._queue: queue.Queue = queue.Queue(maxsize=int(max_queue))
+        # results: a deque the worker polls every batch_s. A queue.Queue would wake the waiting
+        # worker on every put (a futex syscall, ~50 µs on the loop's thread); append is ~0.1 µs.
+        self._results: collections.deque = collections.deque()
+        self.max_queue = int(max_queue)
+        self._wake = threading.Event()
+        self._stopping = False
         self._images: queue.Queue = queue.Queue(maxsize=4)
         self._image_calls = 0
         self._frames: queue.Queue = queue.Queue(maxsize=8)  # offered camera frames (decimated)
@@ -249,7 +254,6 @@ class RerunPublisher:
         self._closed = False
         self._pause = threading.Event()  # tests: stall the worker
         self._pause.set()
-        self._stop = object()
         self._log_lock = threading.Lock()
         self._T_world_crane: np.ndarray | None = None
         self.enabled = bool(spawn or serve or record_path is not None or connect_url)
@@ -308,18 +312,11 @@ class RerunPublisher:
             return
         self._pause.set()
         deadline = time.monotonic() + timeout_s
-        while True:  # the sentinel must get in even when the queue is full
-            try:
-                self._queue.put(self._stop, timeout=0.05)
-                break
-            except queue.Full:
-                if time.monotonic() > deadline:
-                    try:
-                        self._queue.get_nowait()
-                        self.stats.dropped += 1
-                    except queue.Empty:
-                        pass
+        self._stopping = True
+        self._wake.set()
         self._thread.join(max(0.1, deadline - time.monotonic()))
+        if self._thread.is_alive():  # out of time: what is still queued is lost, say how much
+            self.stats.dropped += len(self._results)
         try:
             self._rec.flush(timeout_sec=max(0.5, deadline - time.monotonic()))
         finally:
@@ -334,15 +331,14 @@ class RerunPublisher:
         if self._thread is None or self._closed:
             return False
         self._last_index = (int(result.frame_index), int(result.t_ns))
-        try:
-            self._queue.put_nowait((result, tip_error_mm, truth_tip_world_m))
-        except queue.Full:
+        if len(self._results) >= self.max_queue:
             self.stats.dropped += 1
             return False
+        self._results.append((result, tip_error_mm, truth_tip_world_m))  # atomic under the GIL
         self.stats.published += 1
         return True
 
-    def publish_truth(self, frame_index, t_ns, truth_tip_world_m, tip_error_mm=None, *, timeout_s: float = 5.0) -> bool:
+    def publish_truth(self, frame_index, t_ns, truth_tip_world_m, tip_error_mm=None) -> bool:
         """Add the simulator's truth to the recording after a run (scoring, not estimation):
         ``world/tip_truth`` and ``timeseries/tip_error_mm`` on the same two timelines.
 
@@ -352,7 +348,7 @@ class RerunPublisher:
         truth_tip_world_m : (N, 3) true tip positions [m].
         tip_error_mm : (N,) |measured - truth| [mm], NaN where there was no measurement.
 
-        Queued behind the results (waits up to ``timeout_s`` for room); call before :meth:`close`.
+        Queued behind the results (not subject to ``max_queue``); call before :meth:`close`.
         """
         if self._thread is None or self._closed:
             return False
@@ -363,10 +359,7 @@ class RerunPublisher:
             raise InputError(f"publish_truth: frame_index, t_ns and truth_tip_world_m differ in length "
                              f"({len(f)}, {len(t)}, {len(p)})")
         e = None if tip_error_mm is None else np.asarray(tip_error_mm, dtype=float).ravel()
-        try:
-            self._queue.put(_Truth(f, t, p, e), timeout=timeout_s)
-        except queue.Full:
-            return False
+        self._results.append(_Truth(f, t, p, e))
         return True
 
     def publish_images(self, frames: dict, detections: dict | None = None, *, frame_index: int | None = None,
@@ -518,28 +511,16 @@ class RerunPublisher:
             self._pause.set()
 
     def _worker(self) -> None:
-        stop = False
-        while not stop:
-            self._pause.wait()
+        while True:
+            self._wake.wait(self.batch_s)  # close() wakes it at once
+            self._wake.clear()
+            if not self._pause.is_set():
+                self._pause.wait()
+                continue
+            stop = self._stopping
             items = []
-            try:
-                first = self._queue.get(timeout=0.05)
-            except queue.Empty:
-                first = None
-            if first is self._stop:
-                stop = True
-            elif first is not None:
-                items.append(first)
-                deadline = time.monotonic() + self.batch_s
-                while len(items) < 512:
-                    try:
-                        it = self._queue.get(timeout=max(0.0, deadline - time.monotonic()))
-                    except queue.Empty:
-                        break
-                    if it is self._stop:
-                        stop = True
-                        break
-                    items.append(it)
+            while self._results and len(items) < 4096:
+                items.append(self._results.popleft())
             t0 = time.perf_counter()
             try:
                 truths = [it for it in items if isinstance(it, _Truth)]
@@ -555,6 +536,10 @@ class RerunPublisher:
                 if self.stats.errors <= 3:  # say it, but do not flood the terminal
                     print(f"stereotrack: rerun publisher: {type(exc).__name__}: {exc}", file=sys.stderr)
             self.stats.worker_s += time.perf_counter() - t0
+            if stop and not self._results:
+                return
+            if self._results:
+                self._wake.set()  # more than one batch waiting: no pause
 
     def _send_results(self, items) -> None:
         import rerun as rr

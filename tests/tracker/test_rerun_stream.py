@@ -186,7 +186,7 @@ def test_queue_full_drops_and_never_blocks(tmp_path):
     pub = RerunPublisher(record_path=path, max_queue=8)
     pub.start(None)
     pub.pause_worker(True)
-    time.sleep(0.1)  # let the worker park
+    time.sleep(0.4)  # let the worker park (it polls every batch_s = 0.2 s)
     results = _results(50)
     t0 = time.perf_counter()
     accepted = [pub.publish(r) for r in results]
