@@ -241,7 +241,7 @@ def _track(args) -> int:
         old_handler = None
     duration = args.duration if args.duration is not None else (None if real else 20.0)
     status = _Status(not args.json)
-    vr = bus = pub = None
+    vr = bus = pub = tr = stats = None
     interrupted = False
     extra: dict = {}
     arm = None
@@ -285,10 +285,11 @@ def _track(args) -> int:
             if args.boom_deg is not None:
                 motion_cfg["boom_deg"] = args.boom_deg
             extra["motion"] = motion_cfg
-        if args.record or args.viewer or args.serve:
+        if args.record or args.viewer or args.serve is not None:
             from tracker.rerun_stream import ImageTap, RerunPublisher
 
-            pub = RerunPublisher(spawn=args.viewer, record_path=args.record, serve=args.serve or False)
+            pub = RerunPublisher(spawn=args.viewer, record_path=args.record,
+                                 serve=args.serve if args.serve is not None else False)
             pub.start(rig, recording_name=f"stereotrack track ({extra['rig']})")
             cameras = {k: ImageTap(s, pub) for k, s in cameras.items()}
         if args.backlash_deg is not None:
@@ -335,6 +336,8 @@ def _track(args) -> int:
                 log.error("closing the bus: %s", exc)
         if pub is not None:
             try:
+                if vr is not None and stats is not None:
+                    _publish_truth(pub, tr, vr)
                 pub.close()
             except Exception as exc:
                 log.error("closing the recording: %s", exc)
@@ -361,6 +364,18 @@ def _track(args) -> int:
     else:
         _print_report(out)
     return 0
+
+
+def _publish_truth(pub, tr, vr) -> None:
+    """The simulator's true tip beside every published result, for analysts (scoring data,
+    written after the loop has stopped)."""
+    res = list(tr.results)
+    if not res:
+        return
+    truth = np.array([vr.truth_tip_world_m(r.t_ns) for r in res])
+    meas = np.array([np.full(3, np.nan) if r.tip_world_m is None else r.tip_world_m for r in res])
+    pub.publish_truth([r.frame_index for r in res], [r.t_ns for r in res], truth,
+                      np.linalg.norm(meas - truth, axis=1) * 1e3)
 
 
 def _fmt(v, nd=2):
