@@ -118,9 +118,13 @@ def resolve_rig(vr, rig_path: str | Path | None):
                                     "show the tracker, not the calibration")
 
 
-def point_gimbals(vr, bus, target_world_m: np.ndarray, *, timeout_s: float = 10.0) -> None:
+def point_gimbals(vr, bus, target_world_m: np.ndarray, *, timeout_s: float = 10.0) -> dict[int, int]:
     """Configure the servos and point both gimbals at a world point, open loop from the TRUE
-    gimbal models: the operator aiming the cameras before a measurement (simulator only)."""
+    gimbal models: the operator aiming the cameras before a measurement (simulator only).
+
+    Returns {servo id: signed move [ticks]} (0 if the start could not be read): the loop does
+    not see this move, yet it decides which edge of its backlash dead band each gear output
+    rests against (``TrackerConfig.backlash_last_move_ticks``)."""
     from hardware.gimbal import GimbalPair, aim_angles
 
     truth = vr.truth_rig()
@@ -134,8 +138,14 @@ def point_gimbals(vr, bus, target_world_m: np.ndarray, *, timeout_s: float = 10.
                 raise
             log.warning("configuring the servos failed (%s); retrying", exc)
             time.sleep(0.5)
+    try:
+        start = dict(bus.sync_read_state(ids).positions)
+    except Exception as exc:  # the side stays unknown; the loop then assumes a centred play
+        log.warning("reading the servos before aiming failed (%s)", exc)
+        start = {}
     pair = GimbalPair(bus, truth.gimbals)
     goals = pair.command({g: aim_angles(m, target_world_m) for g, m in truth.gimbals.items()})
+    moved = {i: int(goals[i] - start[i]) if i in start else 0 for i in ids}
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         s = bus.sync_read_state(ids)
@@ -145,6 +155,7 @@ def point_gimbals(vr, bus, target_world_m: np.ndarray, *, timeout_s: float = 10.
     else:
         log.warning("gimbals did not reach their aiming goals within %.0f s", timeout_s)
     time.sleep(0.1)
+    return moved
 
 
 def length_bar_board_model(bar):
@@ -286,7 +297,7 @@ def length_bar_experiment(*, angles_deg: Sequence[float] = TABLE1_ANGLES_DEG,
                 c_b, _ = length_bar_geometry(vr.boards["length_bar"])
                 centre = apply_T(T, c_b)
                 meta["segments"][seg] = {"angle_deg": angle, "orientation": ori, "centre_world_m": centre.tolist()}
-                point_gimbals(vr, bus, centre)
+                last_move = point_gimbals(vr, bus, centre)
                 sink.offset = sink.max_frame + 1
                 sink.done.clear()
                 sink.target = (seg, frames)
@@ -303,7 +314,9 @@ def length_bar_experiment(*, angles_deg: Sequence[float] = TABLE1_ANGLES_DEG,
                     return seg if ok else -1
 
                 sink.segment_fn = seg_fn
-                tr = Tracker(rig, vr.cameras, bus, board=board, config=_tracker_config(vr, **(tracker_config or {})), sinks=[sink])
+                # the loop starts after the aiming move: tell its backlash model where that move left the gears
+                cfg_kw = {"backlash_last_move_ticks": last_move, **(tracker_config or {})}
+                tr = Tracker(rig, vr.cameras, bus, board=board, config=_tracker_config(vr, **cfg_kw), sinks=[sink])
                 tr.start()
                 # a loaded machine runs the loop below the camera rate: leave it time
                 rate = float(vr.camera_settings.frame_rate_hz)
@@ -409,8 +422,9 @@ def crane_circles_experiment(*, boom_angles_deg: Sequence[float] = TABLE2_BOOM_D
                 "reference_circles": {k: c.to_dict() for k, c in refs.items()},
                 "protocol": {"sweep_s": sweep_s, "lift_s": lift_s, "amplitude_deg": amplitude_deg}}
         with DynamixelBus(vr.port, vr.bus_baudrate) as bus:
-            point_gimbals(vr, bus, vr.truth_tip_world_m())
-            tr = Tracker(rig, vr.cameras, bus, config=_tracker_config(vr, **(tracker_config or {})), sinks=[sink])
+            last_move = point_gimbals(vr, bus, vr.truth_tip_world_m())
+            cfg_kw = {"backlash_last_move_ticks": last_move, **(tracker_config or {})}
+            tr = Tracker(rig, vr.cameras, bus, config=_tracker_config(vr, **cfg_kw), sinks=[sink])
             tr.start()
             time.sleep(warmup_s)  # acquisition before the crane moves
             proto = ProtocolMotion(boom_angles_rad=tuple(booms), amplitude_rad=A, sweep_s=sweep_s, lift_s=lift_s)

@@ -98,6 +98,13 @@ class TrackerConfig:
     backlash_rad : gear backlash at the gimbal axis (one value, or per servo id) compensated
         with a play model on the encoder angles; None: each axis's ``backlash_rad`` of the rig
         file (what calibration measured); 0: none.
+    backlash_last_move_ticks : {servo id: signed size [ticks] of each axis's last move before the
+        loop started}, e.g. the aiming move (``tracker.experiments.point_gimbals`` returns it). A
+        move longer than the axis's backlash leaves the gear output against that edge of its
+        dead band, half the backlash behind the encoder, and the play model starts there.
+        Missing / shorter / None: unknown, the model starts centred and is right only after
+        the axis has moved one backlash in one direction; until then a still axis is off by up
+        to half its backlash (0.015 deg on the virtual rig = 2-3 mm of bar length at +-80 deg).
     silent_probe_s : a servo that missed ``silent_after_misses`` reads in a row is only probed
         this often until it answers.
     read_retries : the bus driver's retries during the loop (None: unchanged).
@@ -138,6 +145,7 @@ class TrackerConfig:
     max_interp_gap_s: float = 0.06
     servo_nice: int | None = None
     backlash_rad: float | dict | None = None
+    backlash_last_move_ticks: dict[int, int] | None = None
     mono_sigma_m: float | None = 0.03
     silent_probe_s: float = 0.25
     silent_after_misses: int = 12
@@ -298,6 +306,13 @@ class Tracker:
         axes = [a for g in rig.gimbals.values() for a in (g.pan, g.tilt)]
         self._backlash_rad: dict[int, float] = {
             a.servo_id: float(a.backlash_rad if b is None else b.get(a.servo_id, 0.0) if isinstance(b, dict) else b)
+            for a in axes}
+        # the play model's start: +1 = the last move went towards +angle (rig model's sign), so
+        # the output trails the encoder; 0 = unknown (a move within the dead band, or none)
+        moves = cfg.backlash_last_move_ticks or {}
+        self._play_side: dict[int, float] = {
+            a.servo_id: float(np.sign(moves.get(a.servo_id, 0)) * a.sign)
+            if abs(moves.get(a.servo_id, 0)) * a.rad_per_tick > self._backlash_rad[a.servo_id] else 0.0
             for a in axes}
         self._silent_probe_ns: dict[int, int] = {}
         self._misses: dict[int, int] = {}
@@ -538,12 +553,17 @@ class Tracker:
     def _play(self, servo_id: int, theta_rad: float) -> float:
         """Backlash compensation: the gear output follows the encoder's (motor-side) angle only
         once it leaves a dead band of width ``backlash_rad`` around the output; replaying that
-        play operator on the encoder stream estimates the output angle. The power-up state is
-        unknown (assumed centred): the estimate is right after the first reversal."""
+        play operator on the encoder stream estimates the output angle. The start state is
+        ``config.backlash_last_move_ticks`` (the edge the last move before the loop left the
+        output at), else unknown (assumed centred): then the estimate is right once the axis
+        has moved one backlash in one direction."""
         half = 0.5 * self._backlash_rad.get(servo_id, 0.0)
         out = self._play_out.get(servo_id)
-        if out is None or half <= 0:
+        if half <= 0:
             out = theta_rad
+        elif out is None:
+            # after a motion towards +angle the output trails the encoder by half the band
+            out = theta_rad - self._play_side.get(servo_id, 0.0) * half
         elif theta_rad - out > half:
             out = theta_rad - half
         elif theta_rad - out < -half:
