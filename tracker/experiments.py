@@ -286,6 +286,7 @@ def length_bar_experiment(*, angles_deg: Sequence[float] = TABLE1_ANGLES_DEG,
         meta = {"kind": "length-bar", "rig_provenance": provenance, "note": note,
                 "bar": {"end_ids": list(bar.end_ids), "middle_id": bar.middle_id, "length_m": bar.length_m},
                 "segments": {}, "overrides": overrides or {}}
+        play_offsets: dict[int, float] = {}  # gear play state at the end of the last loop
         with DynamixelBus(vr.port, vr.bus_baudrate) as bus:
             it = positions
             if progress:
@@ -315,7 +316,9 @@ def length_bar_experiment(*, angles_deg: Sequence[float] = TABLE1_ANGLES_DEG,
 
                 sink.segment_fn = seg_fn
                 # the loop starts after the aiming move: tell its backlash model where that move left the gears
-                cfg_kw = {"backlash_last_move_ticks": last_move, **(tracker_config or {})}
+                # (and where the previous loop left them: a short move keeps the side known)
+                cfg_kw = {"backlash_last_move_ticks": last_move, "backlash_offset_rad": play_offsets,
+                          **(tracker_config or {})}
                 tr = Tracker(rig, vr.cameras, bus, board=board, config=_tracker_config(vr, **cfg_kw), sinks=[sink])
                 tr.start()
                 # a loaded machine runs the loop below the camera rate: leave it time
@@ -323,6 +326,7 @@ def length_bar_experiment(*, angles_deg: Sequence[float] = TABLE1_ANGLES_DEG,
                 limit = timeout_s if timeout_s is not None else 20.0 + settle_s + 6.0 * frames / rate
                 sink.done.wait(limit)
                 tr.stop()
+                play_offsets = tr.backlash_offsets_rad()
                 sink.segment_fn = lambda r: -1
                 vr.scene.set_present("length_bar", False)
         an.log_experiment_meta(pub.recording, meta)

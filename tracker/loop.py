@@ -54,6 +54,19 @@ log = logging.getLogger(__name__)
 
 
 # ============================================================================ configuration
+def play_offset_after_move(offset_rad: float | None, move_rad: float, backlash_rad: float) -> float | None:
+    """Gear output minus encoder angle [rad] after the encoder moved ``move_rad`` (a monotonic
+    move), from ``offset_rad`` before it (None: unknown), through a play (dead band) of width
+    ``backlash_rad``: the output stays put until the band's edge catches it. Returns None if
+    still unknown (a short move from an unknown state)."""
+    half = 0.5 * float(backlash_rad)
+    if half <= 0:
+        return 0.0
+    if offset_rad is None:
+        return float(-np.sign(move_rad) * half) if abs(move_rad) > 2 * half else None
+    return float(np.clip(offset_rad - move_rad, -half, half))
+
+
 @dataclass
 class TrackerConfig:
     """Settings of the loop (defaults suit the virtual rig at 30 frames/s).
@@ -99,12 +112,16 @@ class TrackerConfig:
         with a play model on the encoder angles; None: each axis's ``backlash_rad`` of the rig
         file (what calibration measured); 0: none.
     backlash_last_move_ticks : {servo id: signed size [ticks] of each axis's last move before the
-        loop started}, e.g. the aiming move (``tracker.experiments.point_gimbals`` returns it). A
-        move longer than the axis's backlash leaves the gear output against that edge of its
-        dead band, half the backlash behind the encoder, and the play model starts there.
-        Missing / shorter / None: unknown, the model starts centred and is right only after
-        the axis has moved one backlash in one direction; until then a still axis is off by up
-        to half its backlash (0.015 deg on the virtual rig = 2-3 mm of bar length at +-80 deg).
+        loop started}, e.g. the aiming move (``tracker.experiments.point_gimbals`` returns it).
+        The loop does not see that move, yet it decides where the gear output rests in its dead
+        band: a move longer than the backlash leaves it against that edge, half the backlash
+        behind the encoder. Unknown (no entry, None, or a shorter move without
+        ``backlash_offset_rad``): the play model starts centred and is right only after the axis
+        has moved one backlash in one direction; until then a still axis is off by up to half
+        its backlash (0.015 deg on the virtual rig = 1-5 mm of bar length at +-80 deg).
+    backlash_offset_rad : {servo id: output minus encoder angle [rad]} before that move, e.g.
+        :meth:`Tracker.backlash_offsets_rad` of the previous loop on the same gimbals; the move
+        is replayed through the play model from there (so short moves keep the side known).
     silent_probe_s : a servo that missed ``silent_after_misses`` reads in a row is only probed
         this often until it answers.
     read_retries : the bus driver's retries during the loop (None: unchanged).
@@ -146,6 +163,7 @@ class TrackerConfig:
     servo_nice: int | None = None
     backlash_rad: float | dict | None = None
     backlash_last_move_ticks: dict[int, int] | None = None
+    backlash_offset_rad: dict[int, float] | None = None
     mono_sigma_m: float | None = 0.03
     silent_probe_s: float = 0.25
     silent_after_misses: int = 12
@@ -307,13 +325,14 @@ class Tracker:
         self._backlash_rad: dict[int, float] = {
             a.servo_id: float(a.backlash_rad if b is None else b.get(a.servo_id, 0.0) if isinstance(b, dict) else b)
             for a in axes}
-        # the play model's start: +1 = the last move went towards +angle (rig model's sign), so
-        # the output trails the encoder; 0 = unknown (a move within the dead band, or none)
         moves = cfg.backlash_last_move_ticks or {}
-        self._play_side: dict[int, float] = {
-            a.servo_id: float(np.sign(moves.get(a.servo_id, 0)) * a.sign)
-            if abs(moves.get(a.servo_id, 0)) * a.rad_per_tick > self._backlash_rad[a.servo_id] else 0.0
+        offsets = cfg.backlash_offset_rad or {}
+        #: output minus encoder angle at the loop's first reading (None: unknown, centred)
+        self._play_start: dict[int, float | None] = {
+            a.servo_id: play_offset_after_move(offsets.get(a.servo_id), a.sign * moves.get(a.servo_id, 0) * a.rad_per_tick,
+                                               self._backlash_rad[a.servo_id])
             for a in axes}
+        self._play_theta: dict[int, float] = {}
         self._silent_probe_ns: dict[int, int] = {}
         self._misses: dict[int, int] = {}
         self._t_start_ns: int | None = None
@@ -562,14 +581,20 @@ class Tracker:
         if half <= 0:
             out = theta_rad
         elif out is None:
-            # after a motion towards +angle the output trails the encoder by half the band
-            out = theta_rad - self._play_side.get(servo_id, 0.0) * half
+            out = theta_rad + (self._play_start.get(servo_id) or 0.0)
         elif theta_rad - out > half:
             out = theta_rad - half
         elif theta_rad - out < -half:
             out = theta_rad + half
         self._play_out[servo_id] = out
+        self._play_theta[servo_id] = theta_rad
         return out
+
+    def backlash_offsets_rad(self) -> dict[int, float]:
+        """{servo id: estimated gear output minus encoder angle [rad]} at the last encoder reading
+        (within +-backlash/2; only axes with backlash that were read): the start state of a later
+        loop on the same gimbals (``TrackerConfig.backlash_offset_rad``)."""
+        return {i: self._play_out[i] - self._play_theta[i] for i in self._play_theta if self._backlash_rad.get(i, 0.0) > 0}
 
     def _servo_main(self) -> None:
         if self.config.servo_nice is not None:

@@ -60,3 +60,48 @@ def test_play_model_starts_at_the_edge_the_aiming_move_left(axis_sign, move_tick
     # unknown side (no move given, or one shorter than the backlash): centred, half a band off
     assert abs(abs(estimate(None) - truth) - BACKLASH_RAD / 2) < 1e-9
     assert estimate({sid: int(math.copysign(1, move_ticks))}) == pytest.approx(theta)
+
+
+def test_play_offset_after_moves_follows_the_simulated_gear():
+    """Short and long moves in both directions, replayed from a known state, match the gear."""
+    import numpy as np
+
+    from tracker.loop import play_offset_after_move
+
+    rpt = 2 * math.pi / (4096 * 3.0)
+    now = [0]
+    s = SimServo(1, backlash_rad=BACKLASH_RAD, initial_position_ticks=3000, clock=lambda: now[0])
+    f = s._fields
+    s.write(f["Operating Mode"].address, bytes([4]))
+    s.write(f["Torque Enable"].address, bytes([1]))
+    offset = 0.0  # the simulated servo powers up centred
+    unknown = None
+    rng = np.random.default_rng(3)
+    for move in [1, 1, -1, 5, -1, -1, -1, 2, -30, 1, 1, 1, 40] + rng.integers(-3, 4, 20).tolist():
+        goal = s.present_position() + int(move)
+        s.write(f["Goal Position"].address, struct.pack("<i", goal))
+        now[0] += int(3e9)
+        truth = s.output_angle_rad(now[0]) - goal * rpt
+        offset = play_offset_after_move(offset, move * rpt, BACKLASH_RAD)
+        assert offset == pytest.approx(truth, abs=1e-9)
+        unknown = play_offset_after_move(unknown, move * rpt, BACKLASH_RAD)
+        if unknown is not None:  # once a long move fixed the side, it stays right
+            assert unknown == pytest.approx(truth, abs=1e-9)
+    assert unknown is not None
+
+
+def test_tracker_reports_its_play_state_for_the_next_loop():
+    rig, board, _scene, _servos, bus, cams = build(seed=0)
+    axis = next(iter(rig.gimbals.values())).pan
+    sid, half = axis.servo_id, BACKLASH_RAD / 2
+    cfg = TrackerConfig(backlash_rad=BACKLASH_RAD, backlash_last_move_ticks={sid: 40})
+    tr = Tracker(rig, cams, bus, board=board, detector_factory=FakeDetector, config=cfg)
+    tr._play(sid, 0.3)
+    tr._play(sid, 0.3 - 0.5 * half)  # reversal inside the band: the output stays
+    assert tr.backlash_offsets_rad()[sid] == pytest.approx(-half + 0.5 * half)
+    # the next loop, after a 1-tick move back: still known, replayed through the band
+    cfg2 = TrackerConfig(backlash_rad=BACKLASH_RAD, backlash_offset_rad=tr.backlash_offsets_rad(),
+                         backlash_last_move_ticks={sid: -1})
+    tr2 = Tracker(rig, cams, bus, board=board, detector_factory=FakeDetector, config=cfg2)
+    theta = 0.3 - 0.5 * half - axis.sign * axis.rad_per_tick
+    assert tr2._play(sid, theta) == pytest.approx(min(0.3 - half, theta + half))
