@@ -16,12 +16,21 @@ Set-up (simulator truth is used here only to stage the scene, as a test would):
    with ROI tracking and once forced to full-frame detection (re-acquisition cost).
 
 Latency here is "frame available -> tip published"; the replayed frames carry a mid-exposure
-stamp ``readout_s`` (15 ms) before their availability, as a real camera's would. The simulated servos and the pty share the 2 cores with the loop: a pessimistic setup.
+stamp ``readout_s`` (15 ms) before their availability, as a real camera's would.
+
+The simulated servos (the virtual rig's DYNAMIXEL bus with its 0.3 ms reply latency) run in a
+child process by default (``servo_process=True``): they still share the 2 cores and the pty with
+the loop, but not the loop's GIL, like real servos behind a USB adapter. In-process, the bus
+thread holds the GIL while it times every reply (~25 % of the GIL at 250 Hz of 4-servo sync
+reads), a cost of the simulator, not of the tracker; ``servo_process=False`` measures that
+pessimistic setup. The driver waits for in-flight pairs on a condition signalled by a sink
+(no polling: a polling thread takes the GIL thousands of times a second).
 """
 
 from __future__ import annotations
 
 import os
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -80,9 +89,86 @@ class ReplaySource:
         return self._stats
 
 
+class _Progress:
+    """A sink that signals each published result (the replay driver waits on it)."""
+
+    def __init__(self):
+        self.cv = threading.Condition()
+        self.n = 0
+
+    def publish(self, result) -> None:
+        with self.cv:
+            self.n += 1
+            self.cv.notify_all()
+
+    def wait_for(self, n: int, timeout_s: float) -> None:
+        with self.cv:
+            self.cv.wait_for(lambda: self.n >= n, timeout_s)
+
+
+def _servo_process_main() -> None:
+    """Child process (``python -c``): the virtual rig's servos on their pty; answers pickled
+    requests on stdin ("poses": the cameras' true poses now; anything else: stop)."""
+    import pickle
+
+    from hardware.sim.virtual_rig import DEFAULT, VirtualRig
+
+    out, inp = sys.stdout.buffer, sys.stdin.buffer
+    sys.stdout = sys.stderr  # nothing else may write to the message pipe
+    rig_yaml = sys.argv[1] if len(sys.argv) > 1 and sys.argv[1] else None
+    vr = VirtualRig.from_yaml(rig_yaml or DEFAULT)
+    vr.start(cameras=False, motion=False)
+    try:
+        pickle.dump({"port": vr.port, "truth": vr.truth_rig()}, out)
+        out.flush()
+        while pickle.load(inp) == "poses":
+            pickle.dump({c: vr.sim_camera_pose(c) for c in vr.cameras}, out)
+            out.flush()
+    except (EOFError, OSError):
+        pass
+    finally:
+        vr.stop()
+
+
+class _ServoProcess:
+    """The virtual rig's simulated bus in a child process (``port``, ``truth``, ``poses()``)."""
+
+    def __init__(self, rig_yaml):
+        import pickle
+        import subprocess
+
+        self._pickle = pickle
+        self._proc = subprocess.Popen(
+            [sys.executable, "-c", "from tracker.bench import _servo_process_main; _servo_process_main()",
+             str(rig_yaml or "")], stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+        try:
+            info = pickle.load(self._proc.stdout)
+        except (EOFError, pickle.UnpicklingError) as exc:
+            self.stop()
+            raise RuntimeError(f"the simulated servo process did not start: {exc}") from None
+        self.port, self.truth = info["port"], info["truth"]
+
+    def poses(self) -> dict:
+        self._pickle.dump("poses", self._proc.stdin)
+        self._proc.stdin.flush()
+        return self._pickle.load(self._proc.stdout)
+
+    def stop(self) -> None:
+        try:
+            self._pickle.dump("stop", self._proc.stdin)
+            self._proc.stdin.close()
+        except (OSError, ValueError):
+            pass
+        try:
+            self._proc.wait(5.0)
+        except Exception:  # pragma: no cover - best effort
+            self._proc.terminate()
+
+
 def run_bench(*, n_pairs: int = 300, clip: int = 60, workers: int = 2, method: str = "midpoint",
               modes=("roi", "full"), depth: int = 2, scene_dt_s: float = 1.0 / 100.0, progress: bool = True,
-              rig_yaml=None, readout_s: float = 0.015, roi_margin_px: float | None = None) -> dict:
+              rig_yaml=None, readout_s: float = 0.015, roi_margin_px: float | None = None,
+              servo_process: bool = True) -> dict:
     """Run the benchmark; returns the JSON-able result (see ``stereotrack bench track``)."""
     from tqdm import tqdm
 
@@ -92,14 +178,18 @@ def run_bench(*, n_pairs: int = 300, clip: int = 60, workers: int = 2, method: s
     from hardware.sim.virtual_rig import DEFAULT, VirtualRig
     from tracker.loop import Tracker, TrackerConfig
 
-    vr = VirtualRig.from_yaml(rig_yaml or DEFAULT)
-    vr.start(cameras=False, motion=False)
+    vr = VirtualRig.from_yaml(rig_yaml or DEFAULT)  # the scene and cameras (renders here)
+    servos = _ServoProcess(rig_yaml) if servo_process else None
+    if servos is None:
+        vr.start(cameras=False, motion=False)
+    port = servos.port if servos is not None else vr.port
     out: dict = {"image_size": list(next(iter(vr.true_cameras.values())).image_size), "workers": workers,
-                 "method": method, "clip_pairs": clip, "rig": "simulator-truth", "modes": {}}
-    bus = DynamixelBus(vr.port, vr.bus_baudrate)
+                 "method": method, "clip_pairs": clip, "rig": "simulator-truth",
+                 "servos": "child process" if servo_process else "in process", "modes": {}}
+    bus = DynamixelBus(port, vr.bus_baudrate)
     bus.open()
     try:
-        truth = vr.truth_rig()
+        truth = servos.truth if servos is not None else vr.truth_rig()
         t0 = time.monotonic_ns() + 10**9
         motion = motion_from_dict({**((vr.config.get("crane") or {}).get("motion") or {}), "kind": "slew"})
         vr.crane.set_motion(motion, t0_ns=t0)
@@ -119,7 +209,7 @@ def run_bench(*, n_pairs: int = 300, clip: int = 60, workers: int = 2, method: s
         time.sleep(0.3)
         # render the clip from the cameras' true (now static) poses
         images = {c: [] for c in vr.cameras}
-        poses = {c: vr.sim_camera_pose(c) for c in vr.cameras}
+        poses = servos.poses() if servos is not None else {c: vr.sim_camera_pose(c) for c in vr.cameras}
         it = tqdm(range(clip), desc="pre-rendering", disable=not progress)
         t_render = time.perf_counter()
         for k in it:
@@ -136,16 +226,15 @@ def run_bench(*, n_pairs: int = 300, clip: int = 60, workers: int = 2, method: s
                                 capture_queue=depth + 1)
             if roi_margin_px is not None:
                 cfg.roi_margin_px = float(roi_margin_px)
-            tr = Tracker(truth, sources, bus, config=cfg)
+            progress_sink = _Progress()
+            tr = Tracker(truth, sources, bus, config=cfg, sinks=[progress_sink])
             tr.start()
             time.sleep(0.3)  # encoder history fills
             t_start = time.perf_counter()
             bar = tqdm(total=n_pairs, desc=f"bench {mode}", disable=not progress)
             for k in range(n_pairs):
                 # keep at most `depth` pairs in flight
-                wait_until = time.monotonic() + 2.0
-                while tr._frame_index < k - depth and time.monotonic() < wait_until:
-                    time.sleep(0.0002)
+                progress_sink.wait_for(k - depth, 2.0)
                 period = 2 * (clip - 1)
                 j = k % period
                 idx = j if j < clip else period - j  # back and forth through the clip
@@ -155,9 +244,7 @@ def run_bench(*, n_pairs: int = 300, clip: int = 60, workers: int = 2, method: s
                 for c in cams:
                     sources[c].push(Frame(c, k, t, images[c][idx]))
                 bar.update(1)
-            wait_until = time.monotonic() + 5.0
-            while tr._frame_index < n_pairs - 1 and time.monotonic() < wait_until:
-                time.sleep(0.005)
+            progress_sink.wait_for(n_pairs - 1, 5.0)
             elapsed = time.perf_counter() - t_start
             bar.close()
             tr.stop()
@@ -195,5 +282,8 @@ def run_bench(*, n_pairs: int = 300, clip: int = 60, workers: int = 2, method: s
         except Exception:  # pragma: no cover - best effort
             pass
         bus.close()
-        vr.stop()
+        if servos is not None:
+            servos.stop()
+        else:
+            vr.stop()
     return out

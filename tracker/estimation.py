@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from vision.camera import CameraModel
@@ -57,14 +58,51 @@ def common_markers(
     """
     ids_a = np.asarray(ids_a, dtype=np.int64).ravel()
     ids_b = np.asarray(ids_b, dtype=np.int64).ravel()
-    ua, ca = np.unique(ids_a, return_counts=True)
-    ub, cb = np.unique(ids_b, return_counts=True)
-    ids = np.intersect1d(ua[ca == 1], ub[cb == 1])
-    ia = np.array([np.flatnonzero(ids_a == i)[0] for i in ids], dtype=np.int64)
-    ib = np.array([np.flatnonzero(ids_b == i)[0] for i in ids], dtype=np.int64)
     ca_px = np.asarray(corners_a_px, dtype=float).reshape(-1, 4, 2)
     cb_px = np.asarray(corners_b_px, dtype=float).reshape(-1, 4, 2)
-    return ids, ca_px[ia] if len(ids) else np.zeros((0, 4, 2)), cb_px[ib] if len(ids) else np.zeros((0, 4, 2))
+    # a handful of markers per frame: plain Python beats numpy's set routines (sorts, many calls)
+    la, lb = ids_a.tolist(), ids_b.tolist()
+    first_a, first_b = {}, {}
+    dup: set[int] = set()
+    for first, lst in ((first_a, la), (first_b, lb)):
+        for k, i in enumerate(lst):
+            if i in first:
+                dup.add(i)
+            else:
+                first[i] = k
+    ids = sorted(i for i in first_a if i in first_b and i not in dup)
+    if not ids:
+        return np.zeros(0, np.int64), np.zeros((0, 4, 2)), np.zeros((0, 4, 2))
+    ia = [first_a[i] for i in ids]
+    ib = [first_b[i] for i in ids]
+    return np.asarray(ids, dtype=np.int64), ca_px[ia], cb_px[ib]
+
+
+_UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-15)
+
+
+def fast_undistort_normalized(camera: CameraModel, uv_px: np.ndarray) -> np.ndarray:
+    """Pixels (N, 2) -> undistorted normalised coordinates (N, 2), as
+    :meth:`CameraModel.undistort_normalized` but ~10x cheaper on the hot path.
+
+    OpenCV's fixed-point iteration run to convergence (eps 1e-15) matches the Gauss-Newton
+    polished result to ~1e-12 px for usual lenses; one forward distortion checks every point,
+    and any whose round trip misses by more than 1e-10 (a strongly distorted image corner) is
+    redone with the exact method.
+    """
+    uv = np.asarray(uv_px, dtype=float).reshape(-1, 2)
+    if len(uv) == 0:
+        return uv.copy()
+    xy = cv2.undistortPoints(uv.reshape(-1, 1, 2), camera.K, camera.dist, criteria=_UNDISTORT_CRITERIA).reshape(-1, 2)
+    K = camera.K
+    target = np.empty_like(uv)
+    target[:, 1] = (uv[:, 1] - K[1, 2]) / K[1, 1]
+    target[:, 0] = (uv[:, 0] - K[0, 2] - K[0, 1] * target[:, 1]) / K[0, 0]
+    with np.errstate(invalid="ignore"):
+        bad = ~(np.abs(camera.distort_normalized(xy) - target).max(axis=1) <= 1e-10)
+    if bad.any():
+        xy[bad] = camera.undistort_normalized(uv[bad])
+    return xy
 
 
 def _ray_distance_m(camera: CameraModel, T_world_cam: np.ndarray, uv_px: np.ndarray, p_world_m: np.ndarray) -> np.ndarray:
@@ -72,6 +110,32 @@ def _ray_distance_m(camera: CameraModel, T_world_cam: np.ndarray, uv_px: np.ndar
     d = camera.unproject(uv_px) @ T_world_cam[:3, :3].T
     r = p_world_m - T_world_cam[:3, 3]
     return np.linalg.norm(np.cross(r, d), axis=-1)
+
+
+def _midpoint(c1: np.ndarray, d1: np.ndarray, c2: np.ndarray, d2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`vision.triangulation.triangulate_midpoint` for centres (3,) and rays (N, 3), with
+    dot products instead of cross products (|d1 x d2|^2 = |d1|^2 |d2|^2 - (d1.d2)^2): the same
+    points and gaps to rounding, a third of the numpy calls."""
+    from vision.triangulation import PARALLEL_SIN
+
+    w = c1 - c2
+    a = (d1 * d1).sum(1)
+    b = (d1 * d2).sum(1)
+    c = (d2 * d2).sum(1)
+    d = d1 @ w
+    e = d2 @ w
+    den = a * c - b * b
+    parallel = ~(den > PARALLEL_SIN**2 * a * c)  # also catches NaN input
+    den = np.where(parallel, 1.0, den)
+    g1 = (b * e - c * d) / den
+    g2 = (a * e - b * d) / den
+    p1 = c1 + g1[:, None] * d1
+    p2 = c2 + g2[:, None] * d2
+    p = 0.5 * (p1 + p2)
+    gap = np.sqrt(((p1 - p2) ** 2).sum(1))
+    p[parallel] = np.nan
+    gap[parallel] = np.inf
+    return p, gap
 
 
 def triangulate_markers(
@@ -98,22 +162,39 @@ def triangulate_markers(
     if not len(ids):
         return MarkerTriangulation.empty()
     uv_a, uv_b = ca.reshape(-1, 2), cb.reshape(-1, 2)
-    tri = triangulate_pixels(list(cameras), list(T_world_cams), [uv_a, uv_b], method=method)
-    p = tri.p_world_m
-    if tri.residual_kind == "ray_gap_m":
-        gap = tri.residual
-    else:
-        with np.errstate(invalid="ignore"):
-            gap = _ray_distance_m(cameras[0], T_world_cams[0], uv_a, p) + _ray_distance_m(
-                cameras[1], T_world_cams[1], uv_b, p
-            )
     M = len(ids)
+    if method == "midpoint":
+        # the hot path of the loop: the same closed form as triangulate_pixels (seed eq. 5-6),
+        # without its general V-view bookkeeping
+        Ts = [np.asarray(T, dtype=float) for T in T_world_cams]
+        dirs, reproj = [], []
+        for cam, T, uv in ((cameras[0], Ts[0], uv_a), (cameras[1], Ts[1], uv_b)):
+            xy = fast_undistort_normalized(cam, uv)
+            dirs.append(xy @ T[:3, :2].T + T[:3, 2])  # R @ (x, y, 1)
+        p, gap = _midpoint(Ts[0][:3, 3], dirs[0], Ts[1][:3, 3], dirs[1])
+        with np.errstate(invalid="ignore"):
+            for cam, T, uv in ((cameras[0], Ts[0], uv_a), (cameras[1], Ts[1], uv_b)):
+                e = np.sqrt(((cam.project((p - T[:3, 3]) @ T[:3, :3]) - uv) ** 2).sum(-1))
+                reproj.append(np.where(np.isfinite(e), e, np.inf))  # behind a camera: inf
+            err = np.maximum(reproj[0], reproj[1])
+        err[~np.isfinite(p).all(1)] = np.nan
+    else:
+        tri = triangulate_pixels(list(cameras), list(T_world_cams), [uv_a, uv_b], method=method)
+        p = tri.p_world_m
+        err = tri.reproj_err_px
+        if tri.residual_kind == "ray_gap_m":
+            gap = tri.residual
+        else:
+            with np.errstate(invalid="ignore"):
+                gap = _ray_distance_m(cameras[0], T_world_cams[0], uv_a, p) + _ray_distance_m(
+                    cameras[1], T_world_cams[1], uv_b, p
+                )
     ok = np.all(np.isfinite(p.reshape(M, 4, 3)), axis=(1, 2))
     return MarkerTriangulation(
         ids=ids[ok],
         corners_world_m=p.reshape(M, 4, 3)[ok],
         ray_gap_m=np.asarray(gap, float).reshape(M, 4)[ok],
-        reproj_err_px=np.asarray(tri.reproj_err_px, float).reshape(M, 4)[ok],
+        reproj_err_px=np.asarray(err, float).reshape(M, 4)[ok],
     )
 
 

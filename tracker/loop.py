@@ -211,6 +211,14 @@ class _Latencies:
                 q = self._d[stage] = deque(maxlen=self._maxlen)
             q.append(float(ms))
 
+    def add_many(self, stages: dict[str, float]) -> None:
+        with self._lock:
+            for stage, ms in stages.items():
+                q = self._d.get(stage)
+                if q is None:
+                    q = self._d[stage] = deque(maxlen=self._maxlen)
+                q.append(float(ms))
+
     def summary(self) -> dict[str, dict[str, float]]:
         with self._lock:
             out = {}
@@ -270,6 +278,7 @@ class Tracker:
         if board is None:
             board = board_model_from_rig(rig)
         self.board = board
+        self._board_ids = frozenset(int(i) for i in board.ids)  # np.isin is ~20 us per call
         self._dictionary = getattr(board, "dictionary", None) or "DICT_4X4_250"
         self._detector_factory = detector_factory
 
@@ -706,7 +715,7 @@ class Tracker:
         roi_ms = _ms(t0, t1) if roi is not None else 0.0
         full_ms = 0.0 if roi is not None else _ms(t0, t1)
         reacquired = False
-        if roi is not None and not np.isin(found.ids, self.board.ids).any():
+        if roi is not None and self._board_ids.isdisjoint(np.asarray(found.ids).tolist()):
             # the board is not where the filter predicted: search the whole frame now
             found = det.detect(image, None)
             full_ms = _ms(t1, time.perf_counter_ns())
@@ -748,7 +757,7 @@ class Tracker:
                 self.latency.add("detect_full", d.full_ms)
             if d.reacquired:
                 self._fault("reacquisitions")
-            if np.isin(d.ids, [self.board.tracked_id]).any() or np.isin(d.ids, self.board.ids).any():
+            if not self._board_ids.isdisjoint(d.ids.tolist()):
                 self._last_seen_ns[c] = jobs[c].t_exposure_ns
         t_pair = (ja.t_exposure_ns + jb.t_exposure_ns) // 2
 
@@ -843,12 +852,20 @@ class Tracker:
         t5 = self.clock()
         lat["control"] = _ms(t4, t5)
 
-        lost = {c: not np.isin(dets[c].ids, [self.board.tracked_id]).any() for c in self.camera_names}
+        lost = {c: self.board.tracked_id not in dets[c].ids.tolist() for c in self.camera_names}
         with self._faults_lock:
             dropped = dict(self.dropped)
         dropped["unpaired"] = self.pairer.unpaired
         dropped["stale_encoder"] = int(self.faults["stale_encoder"])
         on_board = tri.ids
+        # the result's latencies end just before the publish: the dict handed to the sinks is
+        # final (the publish itself goes to the tracker's statistics only)
+        t6 = self.clock()
+        t_exp_last = max(ja.t_exposure_ns, jb.t_exposure_ns)
+        t_avail_last = max(ja.t_available_ns, jb.t_available_ns)
+        lat["total"] = _ms(t_exp_last, t6)
+        lat["since_available"] = _ms(t_avail_last, t6)
+        lat["processing"] = _ms(t0, t6)
         result = StereoResult(
             frame_index=self._frame_index,
             t_ns=int(t_pair),
@@ -876,7 +893,8 @@ class Tracker:
             seq={c: j.seq for c, j in jobs.items()},
         )
         self._frame_index += 1
-        t6 = self.clock()
+        self.results.append(result)
+        self.latest = result
         for s in self.sinks:
             try:
                 s.publish(result)
@@ -884,18 +902,8 @@ class Tracker:
                 self._fault("sink_errors")
                 log.debug("sink failed: %s", exc)
         t7 = self.clock()
-        lat["publish"] = _ms(t6, t7)
-        t_exp_last = max(ja.t_exposure_ns, jb.t_exposure_ns)
-        t_avail_last = max(ja.t_available_ns, jb.t_available_ns)
-        lat["total"] = _ms(t_exp_last, t7)
-        lat["since_available"] = _ms(t_avail_last, t7)
-        lat["processing"] = _ms(t0, t7)
-        for k, v in lat.items():
-            self.latency.add(k, v)
-        # results carry the latencies measured up to the publish
-        result = replace(result, latency_ms=dict(lat))
-        self.results.append(result)
-        self.latest = result
+        self.latency.add_many(lat)
+        self.latency.add("publish", _ms(t6, t7))
         if self._first_result_ns is None:
             self._first_result_ns = t7
         self._last_result_ns = t7
