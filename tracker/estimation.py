@@ -264,9 +264,20 @@ class BoardPose:
 
 
 def _rigid_fit(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    from vision.fit import rigid_transform
-
-    return rigid_transform(A, B).T  # T_world_board: B (world) ~ T A (board)
+    """T_world_board (4, 4) with B (world) ~ T A (board): Kabsch, as
+    :func:`vision.fit.rigid_transform` without its input checks (a few numpy calls on the hot
+    path); collinear corners (cannot happen with >= 1 whole marker) raise ValueError."""
+    ca, cb = A.mean(axis=0), B.mean(axis=0)
+    H = (A - ca).T @ (B - cb)
+    U, s, Vt = np.linalg.svd(H)
+    if not s[1] > 1e-9 * max(s[0], 1e-300):
+        raise ValueError("board fit: the corners are collinear; the rotation is undetermined")
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
+    R = Vt.T @ D @ U.T
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = cb - R @ ca
+    return T
 
 
 def fit_board(

@@ -131,6 +131,10 @@ class TrackerConfig:
         offset from the pair time, so the triangulation sees simultaneous exposures.
     keep_results : results kept in memory for scoring (oldest dropped).
     gil_switch_interval_s : ``sys.setswitchinterval`` while running (None: leave it).
+    opencv_threads : ``cv2.setNumThreads`` while running (None: leave it). The default 1: the
+        detection workers already run one detection per core; OpenCV's own pool on top
+        oversubscribes 2 cores (its idle workers spin) and costs ~20-30 % more CPU per ROI
+        detection for no gain in throughput. (Process-wide: restored at stop.)
     """
 
     method: str = "midpoint"
@@ -171,6 +175,7 @@ class TrackerConfig:
     motion_compensation: bool = True
     keep_results: int = 200_000
     gil_switch_interval_s: float | None = 0.0005
+    opencv_threads: int | None = 1
 
 
 # ============================================================================ small records
@@ -396,6 +401,11 @@ class Tracker:
             # packet; Python's default 5 ms switch interval would stretch each read to ~10 ms
             self._old_switch_interval = sys.getswitchinterval()
             sys.setswitchinterval(cfg.gil_switch_interval_s)
+        if cfg.opencv_threads is not None:
+            import cv2
+
+            self._old_cv_threads = cv2.getNumThreads()
+            cv2.setNumThreads(int(cfg.opencv_threads))
         self._t_start_ns = self.clock()
         # "never seen" counts from the start: give the cameras a moment before searching
         self._last_seen_ns = {c: self._t_start_ns for c in self.camera_names}
@@ -475,6 +485,10 @@ class Tracker:
                 self._fault("torque_off_failed")
         if getattr(self, "_old_switch_interval", None):
             sys.setswitchinterval(self._old_switch_interval)
+        if getattr(self, "_old_cv_threads", None) is not None:
+            import cv2
+
+            cv2.setNumThreads(self._old_cv_threads)
         self._t_stop_ns = self.clock()
 
     def __enter__(self) -> Tracker:
