@@ -131,6 +131,11 @@ class TrackerConfig:
         offset from the pair time, so the triangulation sees simultaneous exposures.
     keep_results : results kept in memory for scoring (oldest dropped).
     gil_switch_interval_s : ``sys.setswitchinterval`` while running (None: leave it).
+    roi_threshold_window_px : ROI detection thresholds with this one adaptive window [px]
+        instead of OpenCV's sweep of 3, 13 and 23 px: half the detectMarkers time, and with 23
+        the same corners as the sweep on the board at 4-6 m (the sweep's merged candidates
+        come from its largest window there). If it finds no board marker, the full sweep
+        retries the ROI before the full frame is searched. None: always the sweep.
     opencv_threads : ``cv2.setNumThreads`` while running (None: leave it). The default 1: the
         detection workers already run one detection per core; OpenCV's own pool on top
         oversubscribes 2 cores (its idle workers spin) and costs ~20-30 % more CPU per ROI
@@ -175,6 +180,7 @@ class TrackerConfig:
     motion_compensation: bool = True
     keep_results: int = 200_000
     gil_switch_interval_s: float | None = 0.0005
+    roi_threshold_window_px: int | None = 23
     opencv_threads: int | None = 1
 
 
@@ -378,16 +384,24 @@ class Tracker:
         with self._faults_lock:
             self.faults[key] = self.faults.get(key, 0) + inc
 
-    def _detector(self):
-        det = getattr(self._local, "detector", None)
+    def _detector(self, window_px: int | None = None):
+        """This thread's detector; ``window_px``: one adaptive-threshold window (ROI detection)."""
+        dets = getattr(self._local, "detectors", None)
+        if dets is None:
+            dets = self._local.detectors = {}
+        det = dets.get(window_px)
         if det is None:
             if self._detector_factory is None:
                 from vision.markers import MarkerDetector
 
-                det = MarkerDetector(self._dictionary)
-            else:
+                tuning = {} if window_px is None else {"adaptiveThreshWinSizeMin": window_px,
+                                                        "adaptiveThreshWinSizeMax": window_px}
+                det = MarkerDetector(self._dictionary, **tuning)
+            elif window_px is None:
                 det = self._detector_factory(self._dictionary)
-            self._local.detector = det
+            else:
+                det = self._detector(None)  # a custom detector: no tuning
+            dets[window_px] = det
         return det
 
     # ------------------------------------------------------------------ lifecycle
@@ -678,7 +692,7 @@ class Tracker:
                 continue
             t_avail = self.clock()
             roi = self._roi_for(cam, frame.t_exposure_ns)
-            fut = self._pool.submit(self._detect, frame.image, roi)
+            fut = self._pool.submit(self._detect, frame.image, roi, self.config.roi_threshold_window_px)
             job = _Job(cam, int(frame.t_exposure_ns), int(frame.seq), frame.image, t_avail, fut)
             with self._jobs_cv:
                 q = self._jobs[cam]
@@ -721,10 +735,15 @@ class Tracker:
         sigma = math.sqrt(max(float(np.linalg.eigvalsh(pred[2]).max()), 0.0))
         return predict_roi(self.models[cam], T_world_cam, pts, margin_px=self.config.roi_margin_px, sigma_m=sigma)
 
-    def _detect(self, image: np.ndarray, roi) -> _Detected:
+    def _detect(self, image: np.ndarray, roi, window_px: int | None = None) -> _Detected:
         det = self._detector()
         t0 = time.perf_counter_ns()
-        found = det.detect(image, roi)
+        if roi is not None and window_px is not None:
+            found = self._detector(window_px).detect(image, roi)
+            if self._board_ids.isdisjoint(np.asarray(found.ids).tolist()):
+                found = det.detect(image, roi)  # nothing with one window: the full sweep
+        else:
+            found = det.detect(image, roi)
         t1 = time.perf_counter_ns()
         roi_ms = _ms(t0, t1) if roi is not None else 0.0
         full_ms = 0.0 if roi is not None else _ms(t0, t1)
