@@ -592,8 +592,7 @@ class RerunPublisher:
             for g, (up, ut) in r.control_rad_s.items():
                 b.scalar(f"timeseries/pid/{g}/pan", f, t, up)
                 b.scalar(f"timeseries/pid/{g}/tilt", f, t, ut)
-            # a copy: the loop may still be adding its last stages ("publish", "total") to the dict
-            for stage, ms in dict(r.latency_ms).items():
+            for stage, ms in r.latency_ms.items():
                 b.scalar(f"timeseries/latency/{stage}", f, t, ms)
             for key, n in r.dropped.items():
                 b.scalar(f"timeseries/dropped/{key}", f, t, n)

@@ -9,9 +9,10 @@ Names used as dictionary keys:
 - cameras: the rig file's camera names, e.g. ``"cam0"``, ``"cam1"``;
 - gimbals: the rig file's gimbal names, e.g. ``"gimbal0"``, ``"gimbal1"``;
 - stages (``latency_ms``): ``"detect_<cam>"``, ``"pair"``, ``"pose"``, ``"triangulate"``,
-  ``"fit"``, ``"filter"``, ``"control"``, ``"publish"``, and ``"total"`` (from the later
-  frame's exposure timestamp to the published result) and ``"since_available"`` (from the
-  later frame reaching the tracker to the published result).
+  ``"fit"``, ``"filter"``, ``"control"``, ``"processing"``, and ``"total"`` (from the later
+  frame's exposure timestamp to just before the result is published) and ``"since_available"``
+  (from the later frame reaching the tracker to the same instant). The dict is final when a sink
+  receives it; the publish time itself is only in the tracker's statistics.
 
 Consumers (tracker/control.py, tracker/rerun_stream.py, tracker/recording.py) must tolerate
 missing optional values (``None``) and empty arrays: a stereo frame in which the board is lost
