@@ -362,18 +362,22 @@ class ServoAxisPlant:
     def total_delay_s(self) -> float:
         return self.loop_delay_s + 0.5 * self.sample_period_s
 
-    def transfer_function(self):
-        """P(s) from goal-angle rate [rad/s] to axis angle seen in the image [rad]."""
+    def servo_tf(self):
+        """G_servo(s): the servo's own position loop, goal angle -> axis angle (a ``control.TransferFunction``)."""
         import control as ct
 
         tau = self.servo_time_constant_s
         if self.servo_damping is None:
-            servo = ct.tf([1.0], [tau, 1.0])
-        else:
-            wn = 1.0 / tau
-            servo = ct.tf([wn**2], [1.0, 2 * self.servo_damping * wn, wn**2])
+            return ct.tf([1.0], [tau, 1.0])
+        wn = 1.0 / tau
+        return ct.tf([wn**2], [1.0, 2 * self.servo_damping * wn, wn**2])
+
+    def transfer_function(self):
+        """P(s) from goal-angle rate [rad/s] to axis angle seen in the image [rad]."""
+        import control as ct
+
         num, den = ct.pade(self.total_delay_s, self.pade_order)
-        return ct.tf([1.0], [1.0, 0.0]) * servo * ct.tf(num, den)
+        return ct.tf([1.0], [1.0, 0.0]) * self.servo_tf() * ct.tf(num, den)
 
     def frequency_response(self, w_rad_s: np.ndarray) -> np.ndarray:
         """Exact P(jω) (true delay, no Padé)."""
@@ -395,13 +399,7 @@ def discrete_loop(gains: ControlGains, plant: ServoAxisPlant):
     import control as ct
 
     Ts = plant.sample_period_s
-    tau = plant.servo_time_constant_s
-    if plant.servo_damping is None:
-        servo = ct.tf([1.0], [tau, 1.0])
-    else:
-        wn = 1.0 / tau
-        servo = ct.tf([wn**2], [1.0, 2 * plant.servo_damping * wn, wn**2])
-    Pd = ct.c2d(ct.tf([1.0], [1.0, 0.0]) * servo, Ts, method="zoh")
+    Pd = ct.c2d(ct.tf([1.0], [1.0, 0.0]) * plant.servo_tf(), Ts, method="zoh")
     n = int(math.ceil(plant.loop_delay_s / Ts - 1e-9))
     z = ct.tf([1.0, 0.0], [1.0], Ts)
     Cd = gains.kp + gains.ki * Ts / (z - 1)
