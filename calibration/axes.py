@@ -218,10 +218,6 @@ class AxesResult:
     camera: CameraModel | None = None  # refined intrinsics if requested
 
 
-def _orient(w: np.ndarray, ref: np.ndarray) -> int:
-    return 1 if w @ ref >= 0 else -1
-
-
 def estimate_axes(camera: CameraModel, views: list[PatternView], patterns: list[PatternGeometry], *,
                   gimbal: str = "gimbal0", servo_ids: tuple[int, int] = (1, 2),
                   gear_ratio: tuple[float, float] = (3.0, 3.0), zero_ticks: tuple[float, float] | None = None,
