@@ -32,7 +32,7 @@ from scipy.optimize import least_squares
 from vision.camera import CameraModel
 from vision.errors import EstimationError
 from vision.gimbal import AxisModel, GimbalModel
-from vision.transforms import adjoint, exp_so3, gimbal_pose, invert_T, make_T, screw_axis
+from vision.transforms import adjoint, exp_so3, gimbal_pose, invert_T, make_T
 
 FREE, GIMBAL, WORLD = 0, 1, 2
 INTRINSIC_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
@@ -580,7 +580,3 @@ class Bundle:
         gims = [self.gimbal_at(x, g) for g in range(len(self.gimbals))]
         objs = [self.object_at(x, o) for o in range(len(self.objects))]
         return cams, gims, objs
-
-
-def axis_screw(omega: np.ndarray, q: np.ndarray) -> np.ndarray:
-    return screw_axis(omega, q)
