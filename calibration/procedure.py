@@ -569,10 +569,6 @@ def score_against_truth(rig: Rig, truth: Rig, *, span_deg=(25.0, 20.0), n=5) -> 
     return out
 
 
-def nominal_models_from(res: ProcedureResult) -> list[GimbalModel]:
-    return [to_camera_home_base(m) for m in res.rig.gimbals.values()]
-
-
 def sidecar_path(rig_path: str | Path) -> Path:
     """``OUT.yaml`` -> ``OUT.calib.json``: what the rig file has no field for (summary, parameter sigmas)."""
     p = Path(rig_path)
