@@ -349,14 +349,13 @@ class CalibrationSession:
                                                  max_deg=self.s.axis_max_deg, grid=self.s.axis_grid)
                 init = None
                 lim = ((-np.radians(170), np.radians(170)), (-np.radians(60), np.radians(75)))
-                zero = None
                 if self.initial is not None:
                     gi = self.initial.gimbals[g.name]
                     lim = (gi.pan.limits_rad, gi.tilt.limits_rad)
                     if use_initial:
                         init = gi
                 a = estimate_axes(self.cams[c], views, [self.geo], gimbal=g.name, servo_ids=(g.pan_id, g.tilt_id),
-                                  gear_ratio=g.gear_ratio, limits_rad=lim, initial=init, zero_ticks=zero)
+                                  gear_ratio=g.gear_ratio, limits_rad=lim, initial=init)
                 a.model.camera = self.cam_names[c]
                 self.axes.append(a)
                 self.plans.append({"views": views, **plan})
