@@ -609,10 +609,10 @@ class Tracker:
     def _play(self, servo_id: int, theta_rad: float) -> float:
         """Backlash compensation: the gear output follows the encoder's (motor-side) angle only
         once it leaves a dead band of width ``backlash_rad`` around the output; replaying that
-        play operator on the encoder stream estimates the output angle. The start state is
-        ``config.backlash_last_move_ticks`` (the edge the last move before the loop left the
-        output at), else unknown (assumed centred): then the estimate is right once the axis
-        has moved one backlash in one direction."""
+        play operator on the encoder stream estimates the output angle. The start state is where
+        the last move before the loop (``config.backlash_last_move_ticks``, replayed from
+        ``config.backlash_offset_rad``) left the output, else unknown (assumed centred): then
+        the estimate is right once the axis has moved one backlash in one direction."""
         half = 0.5 * self._backlash_rad.get(servo_id, 0.0)
         out = self._play_out.get(servo_id)
         if half <= 0:
