@@ -18,9 +18,10 @@ would. The virtual rig runs on the real monotonic clock: there is no faster-than
 (the servo and camera simulations are real-time by design), so a full crane run takes
 16 x (sweep + lift) ≈ 6 min.
 
-The rig file the tracker uses: ``rig_path`` (e.g. the output of ``stereotrack calibrate all``),
-else :data:`CALIBRATED_RIG` if it exists, else the simulator-truth rig; ``rig_provenance`` in
-every result says which.
+The rig file the tracker uses: ``rig_path`` (e.g. the output of ``stereotrack calibrate all``;
+the CLI passes the shipped calibrated virtual rig, ``stereotrack.defaults.CALIBRATED_VIRTUAL_RIG``,
+unless ``--rig`` says otherwise), else (None or :data:`TRUTH`) the simulator-truth rig;
+``rig_provenance`` in every result says which.
 """
 
 from __future__ import annotations
