@@ -330,7 +330,8 @@ def fit_board(
 # ---------------------------------------------------------------------------- crane
 @dataclass(frozen=True)
 class CraneArm:
-    """The crane's boom as the tracker models it (from the crane's data sheet / the rig file).
+    """The crane's boom as the tracker models it (from the crane's data sheet: the rig file has no
+    field for it; on the virtual rig ``stereotrack track`` takes the virtual-rig YAML's crane section).
 
     ``radius(b) = pivot_radius_m + L cos(b - arm_angle_offset_rad)``,
     ``height(b) = pivot_height_m + L sin(b - arm_angle_offset_rad)``: one rigid arm from the lift
