@@ -375,7 +375,7 @@ class CalibrationSession:
             self.bar.total += 2 * (len(self.s.cross_offsets_deg) + 12)
             for c, g in enumerate(self.gios):
                 self.cap.activate([g.source], self.all_sources)
-                back = self.axes[c].backlash_rad if self.axes else None
+                back = self.backlash[c]  # step 2 of this run, else the rig file's
                 cv = capture_cross_views(self.cap, g, self.models[c], self.cams[c], self.cross,
                                          offsets_deg=self.s.cross_offsets_deg, search_start=self.start_ticks[c])
                 e = estimate_extrinsics(self.cams[c], self.models[c], cv, self.cross, name=g.name, backlash_rad=back)
