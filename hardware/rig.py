@@ -35,6 +35,19 @@ from vision.gimbal import AxisModel, GimbalModel
 from vision.transforms import check_T
 
 
+def load_yaml_file(path: str | Path, what: str):
+    """Parse a YAML file; a missing, binary or malformed file is an InputError naming it."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{what} not found: {path}")
+    try:
+        return yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise InputError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
+    except UnicodeDecodeError:
+        raise InputError(f"{path}: not a text (YAML) file") from None
+
+
 def _array(d: dict, key: str, shape: tuple, where: str) -> np.ndarray:
     if key not in d:
         raise InputError(f"{where}.{key}: missing")
@@ -180,12 +193,5 @@ class Rig:
     @classmethod
     def load(cls, path: str | Path) -> Rig:
         path = Path(path)
-        if not path.is_file():
-            raise InputError(f"rig file not found: {path}")
-        try:
-            data = yaml.safe_load(path.read_text())
-        except yaml.YAMLError as exc:
-            raise InputError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
-        except UnicodeDecodeError:
-            raise InputError(f"{path}: not a text (YAML) file") from None
+        data = load_yaml_file(path, "rig file")
         return cls.from_dict(data, str(path))

@@ -126,9 +126,6 @@ def point_gimbals(vr, bus, target_world_m: np.ndarray, *, timeout_s: float = 10.
     Returns {servo id: signed move [ticks]} (0 if the start could not be read): the loop does
     not see this move, yet it decides which edge of its backlash dead band each gear output
     rests against (``TrackerConfig.backlash_last_move_ticks``)."""
-    from hardware.gimbal import GimbalPair, aim_angles
-
-    truth = vr.truth_rig()
     ids = sorted(vr.servos)
     for attempt in range(4):  # a loaded machine can starve the simulated bus for a moment
         try:
@@ -144,18 +141,10 @@ def point_gimbals(vr, bus, target_world_m: np.ndarray, *, timeout_s: float = 10.
     except Exception as exc:  # the side stays unknown; the loop then assumes a centred play
         log.warning("reading the servos before aiming failed (%s)", exc)
         start = {}
-    pair = GimbalPair(bus, truth.gimbals)
-    goals = pair.command({g: aim_angles(m, target_world_m) for g, m in truth.gimbals.items()})
-    moved = {i: int(goals[i] - start[i]) if i in start else 0 for i in ids}
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        s = bus.sync_read_state(ids)
-        if all(i in s.positions and abs(s.positions[i] - goals[i]) <= 2 for i in ids):
-            break
-        time.sleep(0.02)
-    else:
+    _, goals, reached = vr.aim_from_truth(bus, target_world_m, tol_ticks=2, timeout_s=timeout_s)
+    if not reached:
         log.warning("gimbals did not reach their aiming goals within %.0f s", timeout_s)
-    time.sleep(0.1)
+    moved = {i: int(goals[i] - start[i]) if i in start else 0 for i in ids}
     return moved
 
 

@@ -27,10 +27,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import yaml
 
-from hardware.gimbal import fast_T_world_cam
-from hardware.rig import Rig
+from hardware.gimbal import GimbalPair, aim_angles, fast_T_world_cam
+from hardware.rig import Rig, load_yaml_file
 from hardware.sim.scene import (
     Crane,
     CraneGeometry,
@@ -59,12 +58,7 @@ SCENE_OBJECTS = ("tip_board", "length_bar", "cross", "axis_pattern_gimbal0", "ax
 
 def load_config(path: str | Path = DEFAULT) -> dict:
     path = Path(path)
-    if not path.is_file():
-        raise InputError(f"virtual rig file not found: {path}")
-    try:
-        cfg = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        raise InputError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
+    cfg = load_yaml_file(path, "virtual rig file")
     if not isinstance(cfg, dict):
         raise InputError(f"{path}: expected a mapping at the top level")
     return cfg
@@ -380,6 +374,27 @@ class VirtualRig:
         return p
 
     # ------------------------------------------------------------------ truth
+    def aim_from_truth(self, bus, target_world_m: np.ndarray, *, tol_ticks: int = 2,
+                       timeout_s: float = 10.0) -> tuple[dict, dict[int, int], bool]:
+        """Point both gimbals' optical axes at a world point open loop through the TRUE gimbal
+        models: the operator aiming the cameras (simulator utility, never the pipeline). The
+        servos must be configured. Returns ({gimbal: (pan, tilt)} [rad], {servo id: goal ticks},
+        whether every goal was reached within ``tol_ticks``)."""
+        truth = self.truth_rig()
+        ids = sorted(self.servos)
+        targets = {g: aim_angles(m, target_world_m) for g, m in truth.gimbals.items()}
+        goals = GimbalPair(bus, truth.gimbals).command(targets)
+        deadline = time.monotonic() + timeout_s
+        reached = False
+        while time.monotonic() < deadline:
+            s = bus.sync_read_state(ids)
+            if all(i in s.positions and abs(s.positions[i] - goals[i]) <= tol_ticks for i in ids):
+                reached = True
+                break
+            time.sleep(0.02)
+        time.sleep(0.1)  # let the servo lag settle
+        return targets, goals, reached
+
     def truth_rig(self) -> Rig:
         """The rig file of simulator truth (provenance "simulator-truth"): scoring/bootstrapping only."""
         gimbals = {}

@@ -94,23 +94,10 @@ def _aim_point(vr, spec: str, t_ns: int) -> np.ndarray:
 def point_gimbals_from_truth(vr, bus, target_world_m: np.ndarray, *, timeout_s: float = 15.0) -> dict:
     """Configure the servos over the bus and point both gimbals' optical axes at a world point,
     open-loop from the TRUE gimbal models (simulator utility). Returns {gimbal: (pan, tilt)} [rad]."""
-    from hardware.gimbal import GimbalPair, aim_angles
-
-    rig = vr.truth_rig()
-    ids = sorted(vr.servos)
-    bus.configure_extended_position(ids, **vr.servo_profile)
-    pair = GimbalPair(bus, rig.gimbals)
-    targets = {g: aim_angles(m, target_world_m) for g, m in rig.gimbals.items()}
-    goals = pair.command(targets)
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        sample = bus.sync_read_state(ids)
-        if all(i in sample.positions and abs(sample.positions[i] - goals[i]) <= 1 for i in ids):
-            break
-        time.sleep(0.02)
-    else:
+    bus.configure_extended_position(sorted(vr.servos), **vr.servo_profile)
+    targets, _, reached = vr.aim_from_truth(bus, target_world_m, tol_ticks=1, timeout_s=timeout_s)
+    if not reached:
         raise InputError(f"gimbals did not reach their goals within {timeout_s:g} s on {vr.port}")
-    time.sleep(0.1)  # let the lag settle
     return targets
 
 
