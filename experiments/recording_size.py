@@ -6,7 +6,8 @@ same image policy) from synthetic stereo results: a tip slewing on a circle with
 tip board's markers triangulated in every frame, every scalar of the schema, and camera images
 rendered by the virtual rig (a few per camera, reused: the JPEG size of a rendered frame is set by
 its sensor noise, which every rendering has). Only the wall clock differs: an hour is written in
-a few minutes.
+a few minutes. It also samples the writer's RSS once per simulated minute (``rss_mb``): the
+recorder's own memory, without a tracker (how the SDK's ``.rrd`` footer was found to grow it).
 """
 
 from __future__ import annotations
@@ -65,16 +66,19 @@ def _result(i: int, t_ns: int, rate_hz: float, rng: np.random.Generator, n_marke
 
 
 def synthetic_recording(path: str | Path, minutes: float, *, rate_hz: float = 30.0, images=None,
-                        batch_s: float | None = None, n_markers: int = 4, rig=None, seed: int = 0, progress: bool = False) -> dict:
+                        batch_s: float | None = None, n_markers: int = 4, rig=None, seed: int = 0, progress: bool = False,
+                        footer: bool | None = None) -> dict:
     """Write ``minutes`` of a tracking recording at ``rate_hz`` to ``path`` as fast as possible.
 
     ``images``: the :class:`tracker.rerun_stream.ImagePolicy` (default: the recording default,
-    :data:`tracker.rerun_stream.RECORD_IMAGES`). Returns {path, minutes, frames, bytes,
-    mb_per_hour, write_s, images}.
+    :data:`tracker.rerun_stream.RECORD_IMAGES`); ``footer``: write rerun's footer (default
+    :data:`tracker.rerun_stream.RECORD_FOOTER`). Returns {path, minutes, frames, bytes,
+    mb_per_hour, write_s, images, footer, rss_mb (the process's RSS after each simulated minute)}.
     """
     from tqdm import tqdm
 
-    from tracker.rerun_stream import RECORD_IMAGES, RerunPublisher
+    from experiments.soak import rss_mb as _rss_mb
+    from tracker.rerun_stream import RECORD_FOOTER, RECORD_IMAGES, RerunPublisher
 
     policy = images or RECORD_IMAGES
     path = Path(path)
@@ -85,13 +89,15 @@ def synthetic_recording(path: str | Path, minutes: float, *, rate_hz: float = 30
     n = int(round(minutes * 60 * rate_hz))
     period_ns = int(1e9 / rate_hz)
     t0_ns = 10**12
+    footer = RECORD_FOOTER if footer is None else bool(footer)
     pub = RerunPublisher(record_path=path, image_every_n=policy.every_n, jpeg_quality=policy.jpeg_quality,
-                         flush_s=0.0)
+                         flush_s=0.0, record_footer=footer)
     pub.start(rig, recording_name="synthetic recording", worker=False)
     # the file's batches, as the worker sends them (record_batch_s of results)
     per_batch = max(1, int(round((pub.record_batch_s if batch_s is None else batch_s) * rate_hz)))
     t_wall = time.perf_counter()
     n_img = 0
+    rss_mb, per_min = [], int(round(60 * rate_hz))
     try:
         for i0 in tqdm(range(0, n, per_batch), disable=not progress, desc="writing", unit="batch"):
             res = [_result(i, t0_ns + i * period_ns, rate_hz, rng, n_markers) for i in range(i0, min(n, i0 + per_batch))]
@@ -102,13 +108,17 @@ def synthetic_recording(path: str | Path, minutes: float, *, rate_hz: float = 30
                     imgs.append((r.frame_index, r.t_ns, frames, r.detections, r.roi_px))
                     n_img += len(frames)
             pub.write_now(res, imgs)
+            if (i0 + per_batch) // per_min > i0 // per_min:  # a simulated minute written
+                pub.recording.flush()
+                rss_mb.append(round(_rss_mb(), 1))
     finally:
         pub.close()
     write_s = time.perf_counter() - t_wall
     size = path.stat().st_size
     return {"path": str(path), "minutes": minutes, "frames": n, "bytes": size,
             "mb_per_hour": size / 2**20 / (minutes / 60.0), "write_s": round(write_s, 1), "images": n_img,
-            "policy": {"every_n": policy.every_n, "jpeg_quality": policy.jpeg_quality}, "rate_hz": rate_hz}
+            "policy": {"every_n": policy.every_n, "jpeg_quality": policy.jpeg_quality}, "rate_hz": rate_hz,
+            "footer": footer, "rss_mb": rss_mb}
 
 
 def time_analyze(path: str | Path) -> float:

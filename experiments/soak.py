@@ -29,7 +29,8 @@ from pathlib import Path
 import numpy as np
 
 
-def _rss_mb() -> float:
+def rss_mb() -> float:
+    """This process's resident set size [MB]."""
     with open("/proc/self/statm") as fh:
         return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
@@ -320,7 +321,7 @@ def run_soak(minutes: float, *, sample_s: float = 5.0, record_path: str | Path |
             s.vr.truth = TruthRecorder(truth_frames)
         tr = s.tracker
         tr.sinks.append(minute)
-        rss_start = _rss_mb()
+        rss_start = rss_mb()
         state = {}
 
         def close_minute(now: float) -> None:
@@ -330,7 +331,7 @@ def run_soak(minutes: float, *, sample_s: float = 5.0, record_path: str | Path |
             for smp in samples:
                 for k, v in smp["queues"].items():
                     depth[k] = max(depth.get(k, 0), v)
-            rss = samples[-1]["rss_mb"] if samples else _rss_mb()
+            rss = samples[-1]["rss_mb"] if samples else rss_mb()
             heap = _malloc_mb()
             per_min.append({
                 "minute": len(per_min) + 1,
@@ -352,7 +353,7 @@ def run_soak(minutes: float, *, sample_s: float = 5.0, record_path: str | Path |
 
         def status(_tr) -> None:
             now = time.monotonic()
-            smp = {"rss_mb": _rss_mb(), "threads": threading.active_count(), "open_files": _open_files(),
+            smp = {"rss_mb": rss_mb(), "threads": threading.active_count(), "open_files": _open_files(),
                    "queues": _queue_depths(tr, s.pub)}
             samples.append(smp)
             series.append([round(now - state["t0"], 1), round(smp["rss_mb"], 1), smp["threads"], smp["open_files"]])
@@ -376,7 +377,7 @@ def run_soak(minutes: float, *, sample_s: float = 5.0, record_path: str | Path |
         "frames": stats.frames,
         "stereo_rate_hz": round(stats.stereo_rate_hz, 2),
         "rss_mb_start": round(rss_start, 1),
-        "rss_mb_end": rss[-1] if rss else round(_rss_mb(), 1),
+        "rss_mb_end": rss[-1] if rss else round(rss_mb(), 1),
         "rss_slope_mb_per_min": _slope_per_min(rss),
         "rss_trend": rss_trend(rss, warmup_min),
         "threads_per_min": [m["threads"] for m in per_min],
@@ -399,4 +400,5 @@ def run_soak(minutes: float, *, sample_s: float = 5.0, record_path: str | Path |
     if record_path is not None:
         out["recording"] = str(record_path)
         out["recording_bytes"] = Path(record_path).stat().st_size if Path(record_path).exists() else None
+        out["recording_footer"] = s.pub.record_footer  # rerun's footer grows the writer (tracker/rerun_stream.py)
     return out

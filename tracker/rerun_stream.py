@@ -15,7 +15,11 @@ the file whatever its row count, so 0.2 s batches of ~60 entities alone would ta
 hour) and its own image policy (:data:`RECORD_IMAGES`); scalars and 3D go to both at the loop's
 full rate. The sinks are flushed every ``flush_s`` (a killed process leaves a recording readable
 up to the last flush); a recording disk with less than ``min_free_bytes`` left stops the images
-of the file (counted, logged at ``meta/log``), never the loop.
+of the file (counted, logged at ``meta/log``), never the loop. The file is written without rerun's
+footer by default (``record_footer``, :data:`RECORD_FOOTER`): the SDK builds that footer (a manifest
+of every chunk) in memory for the life of the sink, so a recording with it grows the process by
+~4 MB per minute at the tracker's rate, without bound; without it the file is the stream a killed
+process leaves (readable, analyze reads it somewhat slower), and memory stays flat for a shift.
 
 Everything goes to a dedicated :class:`rerun.RecordingStream` (never the global one), so several
 publishers can coexist (tests, replays). Entity names, components and units are the schema in
@@ -71,6 +75,12 @@ class ImagePolicy:
 #: scalars and 3D at full rate an hour on the virtual rig takes ~0.5 GB (an 8-hour shift ~4 GB,
 #: measured figures in recordings/README.md); the live view keeps its own, denser policy
 RECORD_IMAGES = ImagePolicy(every_n=30, jpeg_quality=70)
+
+#: write rerun's ``.rrd`` footer? The SDK (0.46) keeps every chunk's manifest row in memory until
+#: the file closes (~1.6 kB per chunk and more with many components, i.e. about the file's own
+#: growth rate: rerun-io/rerun#12623), so only bounded recordings may ask for it; a recording of a
+#: shift must not. ``rerun rrd optimize F.rrd -o G.rrd`` adds one afterwards.
+RECORD_FOOTER = False
 
 
 @dataclass
@@ -149,6 +159,8 @@ class RerunPublisher:
         quality (also the recording's when ``record_images`` is None).
     record_images : :class:`ImagePolicy` of the ``.rrd`` file (e.g. :data:`RECORD_IMAGES`).
     record_batch_s : batch period of the file (module docstring).
+    record_footer : write rerun's footer into the file (:data:`RECORD_FOOTER`; memory grows with
+        the recording's length while it is open: bounded recordings only).
     flush_s : flush the sinks this often [s] (0: only at close).
     min_free_bytes : below this free space on the recording's disk the file gets no more images.
     max_queue : capacity of the result queue; a full queue drops the new result (counted).
@@ -179,6 +191,7 @@ class RerunPublisher:
         record_batch_s: float = 2.0,
         flush_s: float = 2.0,
         min_free_bytes: int = 64 * 2**20,
+        record_footer: bool = RECORD_FOOTER,
     ) -> None:
         if image_every_n < 1:
             raise InputError(f"image_every_n must be >= 1, got {image_every_n}")
@@ -197,6 +210,7 @@ class RerunPublisher:
         self.live_images = ImagePolicy(int(image_every_n), int(jpeg_quality))
         self.record_images = record_images or self.live_images
         self.record_batch_s = float(record_batch_s)
+        self.record_footer = bool(record_footer)
         self.flush_s = float(flush_s)
         self.min_free_bytes = int(min_free_bytes)
         self.batch_s = float(batch_s)
@@ -275,7 +289,7 @@ class RerunPublisher:
 
         if self.record_path is not None:
             self.record_path.parent.mkdir(parents=True, exist_ok=True)
-            self._outlets.append(_Outlet("file", stream([rr.FileSink(str(self.record_path))]), self.record_batch_s,
+            self._outlets.append(_Outlet("file", stream([rr.FileSink(str(self.record_path), write_footer=self.record_footer)]), self.record_batch_s,
                                          self.record_images))
         if self.spawn or self.connect_url:
             self._outlets.append(_Outlet("live", stream(lambda rec: self._live_sinks(rr, rec)), self.batch_s,

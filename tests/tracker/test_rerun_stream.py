@@ -481,3 +481,21 @@ def test_sample_recording_follows_the_schema():
     t_ns, frame, tip = tip_track(path)
     assert len(frame) > 10 and np.all(np.diff(frame) > 0) and np.all(np.diff(t_ns) > 0)
     assert np.all(np.isfinite(tip)) and np.all(np.linalg.norm(tip, axis=1) < 20.0)
+
+
+@pytest.mark.parametrize("footer", [False, True])
+def test_recording_footer_policy(tmp_path, footer):
+    """By default the file is written without rerun's footer (the SDK builds it in memory for the
+    life of the sink: the recorder's growth in a shift-long soak); with or without it every row
+    reads back."""
+    path = tmp_path / "f.rrd"
+    results = _results(40)
+    with RerunPublisher(record_path=path, **({"record_footer": True} if footer else {})) as pub:
+        pub.start(None)
+        for r in results:
+            assert pub.publish(r)
+    assert pub.record_footer is footer
+    assert (b"FOOT" in path.read_bytes()[-16:]) is footer  # rerun's stream footer: "RRF2FOOT" + version
+    t_ns, frame, _ = tip_track(path)
+    np.testing.assert_array_equal(frame, [r.frame_index for r in results if r.tip_world_m is not None])
+    assert summarize(path)["frames"] == len(results)
