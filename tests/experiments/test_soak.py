@@ -37,6 +37,7 @@ def test_one_minute_soak_rings_wrap_and_stay_bounded(tmp_path):
     q = res["queue_depth_max_per_min"][0]
     assert q["capture_cam0"] <= 2 and q["capture_cam1"] <= 2 and "publisher" in q
     assert res["torque_off"] is True and res["recording_bytes"] > 0
+    assert res["recording_footer"] is False  # rerun's footer would grow the writer all shift
     assert analyze_recording(rec)["tracking"]["frames"] > 60
 
 
