@@ -12,11 +12,18 @@ import logging
 import time
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 from tracker.board import BoardModel, BoardPose, fit_board
 from tracker.counters import ms
-from tracker.estimation import MarkerTriangulation, _ray_distance_m, triangulate_markers
+from tracker.estimation import (
+    _ZERO3,
+    MarkerTriangulation,
+    _ray_distance_m,
+    fast_undistort_normalized,
+    triangulate_markers,
+)
 from tracker.types import StereoResult
 from vision.transforms import apply_T, rodrigues_to_T
 
@@ -151,14 +158,14 @@ def measure_pair(pair: PairInput, *, cameras: dict, gimbals: dict, board: BoardM
 def triangulate_markers_n(cameras: list, T_world_cams: list, detections: list, method: str = "midpoint",
                           ) -> MarkerTriangulation:
     """Every corner of every marker seen by two or more of V >= 2 views, triangulated from all
-    the views that see it (:func:`vision.triangulation.triangulate_pixels`; least-squares
-    midpoint for > 2 views). A marker id decoded twice in one view is ambiguous there and that
-    view is left out for it. ``ray_gap_m``: the sum of the corner's distances from the rays of
-    the views that saw it (two views: as :func:`tracker.estimation.triangulate_markers`);
-    ``reproj_err_px``: the largest reprojection error over them.
+    the views that see it (least-squares midpoint for > 2 views,
+    :func:`vision.triangulation.triangulate_rays`; other methods through
+    :func:`vision.triangulation.triangulate_pixels`). A marker id decoded twice in one view is
+    ambiguous there and that view is left out for it. ``ray_gap_m``: the sum of the corner's
+    distances from the rays of the views that saw it (two views: as
+    :func:`tracker.estimation.triangulate_markers`); ``reproj_err_px``: the largest reprojection
+    error over them.
     """
-    from vision.triangulation import triangulate_pixels
-
     V = len(cameras)
     if V < 2 or len(T_world_cams) != V or len(detections) != V:
         raise ValueError(f"triangulate_markers_n needs >= 2 views with poses and detections, got {V}")
@@ -181,22 +188,67 @@ def triangulate_markers_n(cameras: list, T_world_cams: list, detections: list, m
     for (_, corners), r in zip(detections, rows, strict=True):
         c = np.asarray(corners, float).reshape(-1, 4, 2)
         u = np.full((M, 4, 2), np.nan)
-        for m, i in enumerate(ids.tolist()):
-            if i in r:
-                u[m] = c[r[i]]
+        hit = [(m, r[i]) for m, i in enumerate(ids.tolist()) if i in r]
+        if hit:
+            u[[m for m, _ in hit]] = c[[k for _, k in hit]]
         uv.append(u.reshape(-1, 2))
-    tri = triangulate_pixels(list(cameras), list(T_world_cams), uv, method=method)
-    p = tri.p_world_m
-    gap = np.zeros(len(p))
-    with np.errstate(invalid="ignore"):
-        for cam, T, u in zip(cameras, T_world_cams, uv, strict=True):
-            seen = np.isfinite(u).all(1)
-            if seen.any():
-                gap[seen] += _ray_distance_m(cam, np.asarray(T, float), u[seen], p[seen])
+    Ts = [np.asarray(T, float) for T in T_world_cams]
+    if method == "midpoint":
+        p, gap, err = _midpoint_n(cameras, Ts, uv)
+    else:
+        from vision.triangulation import triangulate_pixels
+
+        tri = triangulate_pixels(list(cameras), Ts, uv, method=method)
+        p, err = tri.p_world_m, np.asarray(tri.reproj_err_px, float)
+        gap = np.zeros(len(p))
+        with np.errstate(invalid="ignore"):
+            for cam, T, u in zip(cameras, Ts, uv, strict=True):
+                seen = np.isfinite(u).all(1)
+                if seen.any():
+                    gap[seen] += _ray_distance_m(cam, T, u[seen], p[seen])
     ok = np.all(np.isfinite(p.reshape(M, 4, 3)), axis=(1, 2))
     return MarkerTriangulation(ids=ids[ok], corners_world_m=p.reshape(M, 4, 3)[ok],
-                               ray_gap_m=gap.reshape(M, 4)[ok],
-                               reproj_err_px=np.asarray(tri.reproj_err_px, float).reshape(M, 4)[ok])
+                               ray_gap_m=gap.reshape(M, 4)[ok], reproj_err_px=err.reshape(M, 4)[ok])
+
+
+def _midpoint_n(cameras: list, Ts: list, uv: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Least-squares midpoint of V views for N points (NaN pixels: not seen): (p (N, 3), ray gap
+    sum (N,), largest reprojection error (N,)). Each view's pixels are undistorted once
+    (:func:`tracker.estimation.fast_undistort_normalized`, as the two-view path) and its rays
+    reused for the ray distances: the general path undistorted every view twice with the
+    Gauss-Newton method, ~7x the cost for four views."""
+    from vision.triangulation import triangulate_rays
+
+    V, N = len(uv), len(uv[0])
+    dirs = np.full((V, N, 3), np.nan)
+    seen = np.zeros((V, N), bool)
+    for v, (cam, T, u) in enumerate(zip(cameras, Ts, uv, strict=True)):
+        seen[v] = np.isfinite(u).all(1)
+        if seen[v].any():
+            xy = fast_undistort_normalized(cam, u[seen[v]])
+            dirs[v, seen[v]] = xy @ T[:3, :2].T + T[:3, 2]  # R @ (x, y, 1)
+    centres = np.stack([T[:3, 3] for T in Ts])
+    p, _ = triangulate_rays(centres, dirs)
+    with np.errstate(invalid="ignore"):
+        d = dirs / np.linalg.norm(dirs, axis=-1, keepdims=True)
+        dist = np.linalg.norm(np.cross(p[None] - centres[:, None], d), axis=-1)  # (V, N)
+        gap = np.where(seen, dist, 0.0).sum(0)
+        err = np.full(N, -np.inf)
+        fin = np.isfinite(p).all(1)
+        for v, (cam, T, u) in enumerate(zip(cameras, Ts, uv, strict=True)):
+            p_cam = (p[fin] - T[:3, 3]) @ T[:3, :3]
+            e = np.full(N, np.inf)  # behind a camera that saw it: inf
+            if len(p_cam):
+                # one OpenCV call, the same lens model as CameraModel.project
+                dist = np.zeros(12)
+                dist[: len(cam.dist)] = np.ravel(cam.dist)[:12]
+                proj = cv2.projectPoints(p_cam, _ZERO3, _ZERO3, np.asarray(cam.K, float), dist)[0].reshape(-1, 2)
+                e[fin] = np.where(p_cam[:, 2] > 0, np.sqrt(((proj - u[fin]) ** 2).sum(-1)), np.inf)
+            err = np.where(seen[v], np.maximum(err, e), err)
+    bad = ~np.isfinite(p).all(1)
+    err[bad] = np.nan
+    gap[bad] = np.nan
+    return p, gap, err
 
 
 def motion_compensated(T_world_cam: dict, t_exposure_ns: dict, t_pair_ns: int, velocity_m_s: np.ndarray) -> dict:

@@ -182,3 +182,35 @@ def test_frame_pairer_groups_three_cameras_and_drops_the_stale():
     assert p.unpaired == 1
     (group,) = p.push(_F("a", 302))
     assert [f.t_exposure_ns for f in group] == [302, 300, 301]
+
+
+def test_n_view_midpoint_matches_the_general_triangulation_with_distortion():
+    """The hot path's N-view midpoint (one fast undistortion per view, its rays reused for the
+    ray gaps) gives the general path's points, gaps and reprojection errors
+    (:func:`vision.triangulation.triangulate_pixels`, :func:`tracker.estimation._ray_distance_m`)."""
+    from tracker.estimation import _ray_distance_m
+    from vision.triangulation import triangulate_pixels
+
+    _, Ts, ids, corners, _ = _views(4)
+    cam = CameraModel(np.array([[2727.0, 0, 812.5], [0, 2727.0, 617.5], [0, 0, 1]]),
+                      np.array([-0.1, 0.05, 0.0005, -0.0003, 0.0]), (1626, 1236))
+    rng = np.random.default_rng(3)
+    uv = [cam.project_world(invert_T(T), corners.reshape(-1, 3)).reshape(3, 4, 2) + rng.normal(0, 0.4, (3, 4, 2))
+          for T in Ts]
+    # marker 9 unseen by view 1, marker 3 only by views 0 and 3
+    dets = [(ids, uv[0]), (ids[:2], uv[1][:2]), (ids[1:], uv[2][1:]), (ids, uv[3])]
+    tri = triangulate_markers_n([cam] * 4, Ts, dets)
+    assert tri.ids.tolist() == [3, 7, 9]
+    full = [np.full((3, 4, 2), np.nan) for _ in range(4)]
+    for v, (i, u) in enumerate(dets):
+        full[v][[ids.tolist().index(k) for k in i.tolist()]] = u
+    full = [f.reshape(-1, 2) for f in full]
+    ref = triangulate_pixels([cam] * 4, Ts, full, method="midpoint")
+    gap = np.zeros(12)
+    for T, u in zip(Ts, full, strict=True):
+        s = np.isfinite(u).all(1)
+        gap[s] += _ray_distance_m(cam, T, u[s], ref.p_world_m[s])
+    np.testing.assert_allclose(tri.corners_world_m.reshape(-1, 3), ref.p_world_m, atol=1e-9)
+    np.testing.assert_allclose(tri.ray_gap_m.ravel(), gap, rtol=1e-6, atol=1e-12)
+    np.testing.assert_allclose(tri.reproj_err_px.ravel(), ref.reproj_err_px, rtol=1e-6, atol=1e-9)
+    assert (tri.ray_gap_m > 0).all()  # noisy pixels: the rays do not meet
