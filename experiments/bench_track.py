@@ -177,6 +177,10 @@ class _ServoProcess:
             raise RuntimeError(f"the simulated servo process did not start: {exc}") from None
         self.port, self.truth = info["port"], info["truth"]
 
+    @property
+    def pid(self) -> int:
+        return self._proc.pid
+
     def poses(self) -> dict:
         self._pickle.dump("poses", self._proc.stdin)
         self._proc.stdin.flush()
@@ -201,6 +205,43 @@ def load_average() -> dict:
     except OSError:  # pragma: no cover
         return {"1min": None, "5min": None, "15min": None}
     return {"1min": round(a[0], 2), "5min": round(a[1], 2), "15min": round(a[2], 2)}
+
+
+#: thread name prefix -> the loop's stage it runs (tracker.loop's threads; the pool's "detect_N")
+THREAD_STAGES = (("servo", "servo"), ("capture", "capture_roi"), ("detect", "detect"), ("process", "process"),
+                 ("MainThread", "driver"))
+
+
+def thread_cpu_s() -> dict[int, tuple[str, float]]:
+    """{thread id: (stage, CPU time [s])} of this process's live Python threads (their own CPU
+    clocks: unlike wall time, what a thread costs holds when other processes load the machine)."""
+    out = {}
+    for th in threading.enumerate():
+        try:
+            cpu = time.clock_gettime(time.pthread_getcpuclockid(th.ident))
+        except (OSError, AttributeError, TypeError, ValueError):  # ended meanwhile, or no per-thread clocks
+            continue
+        stage = next((st for prefix, st in THREAD_STAGES if th.name.startswith(prefix)), "other")
+        out[th.ident] = (stage, cpu)
+    return out
+
+
+def stage_cpu_ms(before: dict, after: dict, n: int) -> dict[str, float]:
+    """CPU time per frame group [ms] of each stage's threads between two :func:`thread_cpu_s`."""
+    out: dict[str, float] = {}
+    for ident, (stage, cpu) in after.items():
+        out[stage] = out.get(stage, 0.0) + cpu - before.get(ident, (stage, 0.0))[1]
+    return {k: round(1e3 * v / max(1, n), 3) for k, v in sorted(out.items())}
+
+
+def process_cpu_s(pid: int) -> float | None:
+    """User + system CPU time [s] of another process (``/proc``; None where there is none)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
 
 
 def _rig_path(rel: str = RIG_4) -> str:
@@ -291,7 +332,8 @@ def _run_modes(staged: _Staged, modes, *, processes: bool, pyramid_levels: int, 
         for name, pace in ((mode, None), (f"{mode}_paced", pace_hz)):
             if name == mode or pace:
                 out[name] = _run_mode(mode, staged.truth, staged.bus, staged.images, processes=processes,
-                                      pyramid_levels=pyramid_levels, pace_hz=pace, overrides=overrides, **kw)
+                                      pyramid_levels=pyramid_levels, pace_hz=pace, overrides=overrides,
+                                      servo_pid=None if staged.servos is None else staged.servos.pid, **kw)
     return out
 
 
@@ -438,7 +480,8 @@ def _drive(sources: dict, images: dict, *, n_pairs: int, clip: int, depth: int, 
 
 def _run_mode(mode: str, truth, bus, images: dict, *, n_pairs: int, clip: int, workers: int, method: str, depth: int,
               readout_s: float, roi_margin_px: float | None, progress: bool, processes: bool = True,
-              pyramid_levels: int = 1, pace_hz: float | None = None, overrides: dict | None = None) -> dict:
+              pyramid_levels: int = 1, pace_hz: float | None = None, overrides: dict | None = None,
+              servo_pid: int | None = None) -> dict:
     """One mode ("roi" or "full") of the benchmark: the loop on the replayed clip; its figures.
     ``pace_hz``: frames pushed on a fixed schedule at that rate (a camera) instead of as fast as
     the loop takes them."""
@@ -467,6 +510,7 @@ def _run_mode(mode: str, truth, bus, images: dict, *, n_pairs: int, clip: int, w
     time.sleep(0.3)  # encoder history fills
     t_start = time.perf_counter()
     cpu0 = resource.getrusage(resource.RUSAGE_SELF)
+    threads0, servo0 = thread_cpu_s(), None if servo_pid is None else process_cpu_s(servo_pid)
     label = f"bench {mode}{f' paced {pace_hz:g} Hz' if pace_hz else ''} {len(cams)} cams {'processes' if processes else 'single process'}"
     bar = tqdm(total=n_pairs, desc=label, disable=not progress)
     gc_pauses = _GcPauses().start()
@@ -477,6 +521,7 @@ def _run_mode(mode: str, truth, bus, images: dict, *, n_pairs: int, clip: int, w
     gc_pauses.stop()
     bar.close()
     cpu1 = resource.getrusage(resource.RUSAGE_SELF)
+    threads1, servo1 = thread_cpu_s(), None if servo_pid is None else process_cpu_s(servo_pid)
     tr.stop()
     st = tr.stats()
     # CPU time per frame group holds under load where rates do not: the loop's process (with
@@ -486,6 +531,12 @@ def _run_mode(mode: str, truth, bus, images: dict, *, n_pairs: int, clip: int, w
     w = tr.capture.procs.cpu_s() if tr.capture.procs is not None else None
     cpu["workers"] = None if w is None else 1e3 * w / n
     cpu["total"] = cpu["loop_process"] + (cpu["workers"] or 0.0)
+    cpu = {k: None if v is None else round(v, 2) for k, v in cpu.items()}
+    # per stage: the loop's threads by what they run, the processing thread's stages, and the
+    # simulated servos' process (not the loop's cost: a real bus is a USB adapter)
+    cpu["threads"] = stage_cpu_ms(threads0, threads1, n)
+    cpu["process_stages"] = {k: round(v["mean"], 3) for k, v in tr.cpu_ms.summary().items()}
+    cpu["servo_simulator"] = None if servo0 is None or servo1 is None else round(1e3 * (servo1 - servo0) / n, 2)
     # context switches of the loop's process per group: each thread hand-over (a wake-up, the
     # interpreter lock passed on) is one; a figure of the design that the load changes little
     switches = {"voluntary": (cpu1.ru_nvcsw - cpu0.ru_nvcsw) / n, "involuntary": (cpu1.ru_nivcsw - cpu0.ru_nivcsw) / n}
@@ -503,7 +554,7 @@ def _run_mode(mode: str, truth, bus, images: dict, *, n_pairs: int, clip: int, w
         "latency_ms": {k: lat.get("since_available", {}).get(k) for k in ("p50", "p99", "max")},
         "stages_ms": stages,
         "encoder_rate_hz": st.encoder_rate_hz,
-        "cpu_ms_per_frame": {k: None if v is None else round(v, 2) for k, v in cpu.items()},
+        "cpu_ms_per_frame": cpu,
         "context_switches_per_frame": {k: round(v, 1) for k, v in switches.items()},
         "dropped": st.dropped,
         "gc": gc_pauses.summary(),

@@ -104,7 +104,8 @@ class DetectionConfig:
         the sweep on the board at 4-6 m: the sweep's merged candidates come from its largest
         window there; measured in experiments/README.md). If it finds no board marker, the full
         sweep retries the ROI before the full frame is searched. None: always the sweep.
-    capture_queue : per-camera jobs waiting for the processing thread (oldest dropped).
+    capture_queue : per-camera jobs waiting for the processing thread; a frame arriving while
+        that many wait is dropped before its ROI and detection (``Capture.admit``).
     inline : detect in the camera's capture thread itself (one thread per camera: the cameras'
         detections still run in parallel, OpenCV releasing the interpreter lock) instead of
         handing each frame to the ``workers`` thread pool, which costs a thread wake-up and a

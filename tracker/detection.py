@@ -201,6 +201,10 @@ class Capture:
         self._dropped = {c: 0 for c in sources}
         #: {camera: stamp minus true mid-exposure [ns]} (the rig file's camera_time_offsets)
         self.stamp_offset_ns: dict[str, int] = {}
+        #: frames of the cameras within this of each other are one group: one admission decision
+        #: for all of them (:meth:`admit`; the loop sets the pairer's tolerance; None: per camera)
+        self.group_tolerance_ns: int | None = None
+        self._decisions: deque[tuple[int, bool]] = deque(maxlen=8 * max(1, len(sources)))
 
     def exposure_ns(self, cam: str, frame) -> int:
         """The frame's true mid-exposure time [ns]: its stamp less the camera's calibrated offset
@@ -257,6 +261,26 @@ class Capture:
         with self._cv:
             return dict(self._dropped)
 
+    def admit(self, cam: str, t_exposure_ns: int) -> bool:
+        """Whether a new frame of ``cam`` gets its ROI and detection: not while ``capture_queue``
+        of its jobs already wait for the processing thread. Such a frame is dropped (and counted)
+        before any work: dropping the oldest waiting job instead throws away a detection already
+        paid for under the interpreter lock, and at a camera's fixed rate that waste made a loop
+        that fell behind fall further behind (experiments/README.md "Hot path"). The first camera
+        of a group decides for all its frames (within ``group_tolerance_ns``), so that a group is
+        dropped or kept whole and no partner is left unpaired."""
+        tol = self.group_tolerance_ns
+        with self._cv:
+            keep = None
+            if tol:
+                keep = next((k for t, k in self._decisions if abs(t - t_exposure_ns) <= tol), None)
+            if keep is None:
+                keep = len(self._jobs[cam]) < self.config.capture_queue
+                self._decisions.append((t_exposure_ns, keep))
+            if not keep:
+                self._dropped[cam] += 1
+            return keep
+
     def run(self, cam: str, stop: threading.Event) -> None:
         """The capture thread of ``cam``."""
         src = self.sources[cam]
@@ -273,6 +297,8 @@ class Capture:
             # callback) keeps the latency honest when this thread wakes late on a loaded machine
             t_avail = getattr(frame, "t_available_ns", None) or self.clock()
             t_exp = self.exposure_ns(cam, frame)
+            if not self.admit(cam, t_exp):
+                continue
             roi = self.roi_for(cam, t_exp)
             fut = self._submit(cam, frame.image, roi)
             if fut is None:  # the camera's worker is a whole ring behind: drop the frame

@@ -109,6 +109,9 @@ class Tracker:
 
         self.faults = Faults()
         self.latency = Latencies()
+        #: the processing thread's own CPU time per stage of a group [ms] (wall-clock latencies
+        #: include the waits for the interpreter lock and a core; this does not)
+        self.cpu_ms = Latencies(maxlen=2048)
         self.alarm_monitor: AlarmMonitor | None = None
         self._frame_print: dict = {}  # camera -> its previous image
         self._alarms_sent: set[str] = set()
@@ -123,6 +126,7 @@ class Tracker:
                                 limits={g: profile_limits(self.gimbal_models[g], cfg.servo) for g in self.gimbal_names},
                                 faults=self.faults)
         self.capture = Capture(self.sources, self.detection, cfg.detection, self._roi_for, self.faults, clock)
+        self.capture.group_tolerance_ns = self.pairer.tolerance_ns
         if m.time_offsets:
             self.capture.stamp_offset_ns = stamp_offsets_ns(rig, self.camera_names)
         self.acquisition: Acquisition | None = None
@@ -468,12 +472,16 @@ class Tracker:
         """One synchronised group of frames, one per camera (a pair with two cameras)."""
         jobs = {j.camera: j for j in group}
         lat: dict[str, float] = {}
+        c0 = time.thread_time_ns()
         dets = self._collect(jobs, lat)
         t0 = self.clock()
+        c1 = time.thread_time_ns()
         pair = self._pair_input(jobs, dets)
         t_input = self.clock()
+        c2 = time.thread_time_ns()
         meas = measure_pair(pair, cameras=self.models, gimbals=self._gimbal_of_camera, board=self.board,
                             config=self.config.measure, clock=self.clock)
+        c3 = time.thread_time_ns()
         lat.update(meas.latency_ms)
         lat["pose"] += ms(t0, t_input)  # the encoder look-ups are part of the pose stage
         for e in meas.events:
@@ -481,6 +489,7 @@ class Tracker:
         t3 = self.clock()
         out = self._filter(pair.t_pair_ns, meas)
         t4 = self.clock()
+        c4 = time.thread_time_ns()
         lat["filter"] = ms(t3, t4)
         tip = meas.tip_world_m
         boom = None
@@ -495,7 +504,10 @@ class Tracker:
         t5 = self.clock()
         lat["control"] = ms(t4, t5)
         angles = {self.gimbal_of[c]: a for c, a in pair.angles_rad.items() if a is not None}
+        c5 = time.thread_time_ns()
         self._publish(jobs, dets, meas, out, boom, angles, image_error, control, lat, t0)
+        self.cpu_ms.add_many({"collect": ms(c0, c1), "input": ms(c1, c2), "measure": ms(c2, c3), "filter": ms(c3, c4),
+                              "control": ms(c4, c5), "publish": ms(c5, time.thread_time_ns())})
 
     def _publish(self, jobs, dets, meas: PairMeasurement, out, boom, angles, image_error, control, lat, t0) -> None:
         """Build the pair's :class:`StereoResult`, keep it, hand it to the sinks."""

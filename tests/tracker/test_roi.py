@@ -141,3 +141,62 @@ def test_inline_detection_runs_in_the_capture_thread_without_a_pool():
         assert pooled._submit("cam0", np.zeros((8, 8), np.uint8), (0, 0, 8, 8)).result(5.0)[0] != threading.get_ident()
     finally:
         pooled.shutdown()
+
+
+def test_a_frame_is_dropped_before_its_detection_while_the_processing_thread_is_behind():
+    """``Capture.admit``: with ``capture_queue`` jobs waiting, a new frame costs no ROI and no
+    detection; the first camera of a group decides for all its frames (no unpaired partner)."""
+    import threading
+    import time
+
+    from tracker.detection import Capture
+
+    stop = threading.Event()
+
+    class _Source:
+        def __init__(self, frames):
+            self.frames, self.stopped = list(frames), False
+
+        def read(self, timeout_s):
+            if self.frames:
+                return self.frames.pop(0)
+            self.stopped = True
+            stop.set()  # this camera's frames are all delivered: its capture thread returns
+            return None
+
+    class _Frame:
+        def __init__(self, t):
+            self.t_exposure_ns, self.seq, self.image = t, t, np.zeros((4, 4), np.uint8)
+
+    class _Detection:
+        _factory = object()
+        calls: list = []
+
+        def detect(self, image, roi, window):
+            self.calls.append(roi)
+            return roi
+
+    periods = [k * 10 * MS for k in range(6)]
+    srcs = {"cam0": _Source(_Frame(t) for t in periods), "cam1": _Source(_Frame(t + MS) for t in periods)}
+    det = _Detection()
+    rois: list = []
+    cap = Capture(srcs, det, DetectionConfig(inline=True, capture_queue=2), lambda c, t: rois.append((c, t)), Faults(),
+                  time.monotonic_ns)
+    cap.group_tolerance_ns = 5 * MS
+    cap.start()
+    cap.run("cam0", stop)  # nobody takes the jobs: the processing thread is behind
+    stop.clear()
+    with cap._cv:  # meanwhile the processing thread takes cam0's first job
+        cap._jobs["cam0"].popleft()
+        cap._arrivals.remove("cam0")
+    cap.run("cam1", stop)
+    # two frames of each camera detected, the other four dropped unseen; cam1 followed cam0's
+    # decisions although its own queue had room for its third frame
+    assert len(det.calls) == 4 and len(rois) == 4
+    assert cap.dropped() == {"cam0": 4, "cam1": 4}
+    assert [j.t_exposure_ns for j in cap._jobs["cam1"]] == [MS, 11 * MS]
+    with cap._cv:
+        cap._jobs["cam0"].clear()
+        cap._jobs["cam1"].clear()
+    assert cap.admit("cam0", 100 * MS) and cap.admit("cam1", 101 * MS)  # caught up: kept again
+    cap.shutdown()
