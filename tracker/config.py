@@ -105,7 +105,10 @@ class DetectionConfig:
         window there; measured in experiments/README.md). If it finds no board marker, the full
         sweep retries the ROI before the full frame is searched. None: always the sweep.
     capture_queue : per-camera jobs waiting for the processing thread; a frame arriving while
-        that many wait is dropped before its ROI and detection (``Capture.admit``).
+        that many wait is dropped before its ROI and detection (``Capture.admit``). 1: a frame
+        waits behind at most the group in processing (paced at 100 Hz, at load 16: p50 / p99
+        8.9 / 81 and 16.7 / 125 ms against 16.7 / 141 and 28.1 / 221 ms with 2, at the same
+        rate; experiments/README.md "Hot path").
     inline : detect in the camera's capture thread itself (one thread per camera: the cameras'
         detections still run in parallel, OpenCV releasing the interpreter lock) instead of
         handing each frame to the ``workers`` thread pool, which costs a thread wake-up and a
@@ -130,7 +133,7 @@ class DetectionConfig:
     use_roi: bool = True
     roi_margin_px: float = 40.0
     roi_threshold_window_px: int | None = 23
-    capture_queue: int = 2
+    capture_queue: int = 1
     inline: bool = False
     opencv_threads: int | None = 1
     processes: bool = False
