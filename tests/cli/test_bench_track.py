@@ -43,6 +43,9 @@ def test_bench_track_json_has_the_issue_fields():
     assert res["processes"]["modes"]["roi"]["cpu_ms_per_frame"]["workers"] > 0
     assert res["cameras_4"]["modes"]["full"]["cameras"] == 4 and res["cameras_3"]["modes"]["roi_paced"]["cameras"] == 3
     assert set(res["modes"]["roi"]["gc"]) == {"gen0", "gen1", "gen2"}
+    cpu = res["modes"]["roi"]["cpu_ms_per_frame"]  # per stage: the loop's threads, the processing thread's stages
+    assert {"servo", "capture_roi", "detect", "process"} <= set(cpu["threads"]) and cpu["threads"]["detect"] > 0
+    assert {"measure", "filter", "publish"} <= set(cpu["process_stages"]) and cpu["servo_simulator"] is not None
     for r in res["ratio"].values():
         assert set(r) == {"roi_rate", "roi_latency_p99", "reacquire_rate", "reacquire_latency_p99"}
     for k in ("load_start", "load_end"):
@@ -60,3 +63,37 @@ def test_bench_track_rejects_bad_arguments():
     A.modes, A.pyramid_levels = "roi", 7
     with pytest.raises(InputError, match="--pyramid-levels"):
         _bench(A())
+
+
+def test_stage_cpu_is_each_stage_threads_own_cpu_time_per_group():
+    """The per-stage CPU figures of ``bench track``: a thread's own CPU clock, grouped by the
+    loop's thread names; a thread that sleeps costs nothing, one that computes does."""
+    import threading
+    import time
+
+    from experiments.bench_track import stage_cpu_ms, thread_cpu_s
+
+    go, done = threading.Event(), threading.Event()
+
+    def busy():
+        go.wait()
+        t_end = time.thread_time() + 0.05
+        while time.thread_time() < t_end:
+            pass
+        done.wait()
+
+    workers = [threading.Thread(target=busy, name="process", daemon=True),
+               threading.Thread(target=done.wait, name="capture-cam0", daemon=True)]
+    for th in workers:
+        th.start()
+    before = thread_cpu_s()
+    go.set()
+    for _ in range(200):  # a loaded machine may take a while to give the thread its 50 ms
+        time.sleep(0.05)
+        per_group = stage_cpu_ms(before, thread_cpu_s(), 10)
+        if per_group["process"] >= 4.9:
+            break
+    done.set()
+    assert 4.9 <= per_group["process"] < 50  # 50 ms of CPU over 10 groups
+    assert per_group["capture_roi"] < 1.0  # waited on an event: no CPU
+    assert "driver" in per_group  # the calling (main) thread
