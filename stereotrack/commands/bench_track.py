@@ -19,8 +19,9 @@ published) with frames fed as fast as the loop takes them (two groups in flight:
 includes the wait behind the other), paced {input, stereo_rate_hz, latency_ms, dropped} with
 frames coming at --pace-hz as from a camera, reacquire {rate_hz, latency_ms, paced}, the same in
 single_process, processes (or default, when --single-process / --processes picks the headline),
-cameras_3 and cameras_4, ratio (each new path over the old one), per mode the stages, CPU time per frame group, drops, and the load average at the
-start and end (load_start, load_end; every mode has its own too).
+cameras_3 and cameras_4, ratio (each new path over the old one), per mode the stages, CPU time per frame group (cpu_ms_per_frame: the
+process, the workers, each of the loop's threads by stage, the processing thread's stages, the simulated servos),
+drops, and the load average at the start and end (load_start, load_end; every mode has its own too).
 """
 
 
@@ -86,9 +87,11 @@ def _bench(args) -> int:
     for name, blk in blocks:
         for m, r in blk["modes"].items():
             lat = r["latency_ms"]
+            cpu = r["cpu_ms_per_frame"]
+            stages = ", ".join(f"{k} {v:.2f}" for k, v in (cpu.get("threads") or {}).items() if k != "other")
             print(f"{name} {m:4s} ({r['cameras']} cams): {r['stereo_rate_hz']:6.1f} frames/s, latency p50 {lat['p50']:.1f} ms, "
                   f"p99 {lat['p99']:.1f} ms ({r['frames']} groups, {r['tip_fraction'] * 100:.0f} % with a tip, "
-                  f"load {r['load_start']['1min']}-{r['load_end']['1min']})")
+                  f"load {r['load_start']['1min']}-{r['load_end']['1min']}); CPU per group {cpu['total']:.1f} ms ({stages})")
     for name, r in (res.get("ratio") or {}).items():
         print(f"{name} / old single-process path: " + ", ".join(f"{k} {v:.2f}" for k, v in r.items()))
     return 0
