@@ -227,6 +227,10 @@ class AxesResult:
     views: list = field(default_factory=list)
     #: per axis the scatter [deg] of its sweep's rotations against each candidate reading (choose_free_axes)
     reading_choice: dict = field(default_factory=dict)
+    #: a preloaded tilt's flank change in the sweep (calibration.balance), None if not seen; then
+    #: ``approach_offset_rad[1]`` is its dead band (signed: the angle past the change is the
+    #: reading's minus it) and ``backlash_sigma_rad[1]`` its sigma
+    flank_change: object = None
 
 
 def parameters_significant(res, tag: str, p: float = 1e-3) -> bool:
@@ -291,8 +295,13 @@ def choose_free_axes(camera: CameraModel, views: list[PatternView], patterns: li
     free, info = [True, True], {}
     for axis, name in ((0, "pan"), (1, "tilt")):
         sel, poses = [], []
+        # one board per sweep: rotations relative to each other are known only within one board
+        pats = [v.pattern for v in views if v.sweep == name and v.history is not None and v.pattern in geo]
+        if not pats:
+            continue
+        best = max(set(pats), key=pats.count)
         for v in views:
-            if v.sweep != name or v.history is None or v.pattern not in geo:
+            if v.sweep != name or v.history is None or v.pattern != best:
                 continue
             P, uv = geo[v.pattern].match(v.ids, v.corners_px)
             if len(P) < 8:
@@ -335,9 +344,18 @@ def estimate_axes(camera: CameraModel, views: list[PatternView], patterns: list[
         return res
     free, info = choose_free_axes(camera, views, patterns, stamp_offset_ns=stamp_offset_ns)
     eff = [with_effective_ticks(v, free, stamp_offset_ns) for v in views]
-    res = estimate_axes_once(camera, eff, patterns, force_preloaded=(not free[0], not free[1]), **kw)
+    fc = None
+    if not free[1]:  # a preloaded tilt: its dead band shows where its load changes flank
+        from calibration.balance import tilt_flank_change
+
+        home = (kw.get("zero_ticks") or (None, float(np.median([v.tilt_ticks for v in eff]))))[1]
+        tpd = TICKS_PER_MOTOR_TURN * kw.get("gear_ratio", (3.0, 3.0))[1] / 360.0
+        fc, eff = tilt_flank_change(camera, eff, patterns, home, tpd)
+    res = estimate_axes_once(camera, eff, patterns, force_preloaded=(not free[0], not free[1]),
+                             flank_step=(False, fc is not None), **kw)
     res.views = eff
     res.reading_choice = info
+    res.flank_change = fc
     return res
 
 
@@ -347,7 +365,9 @@ def estimate_axes_once(camera: CameraModel, views: list[PatternView], patterns: 
                        limits_rad: tuple[tuple[float, float], tuple[float, float]] | None = None,
                        refine: bool = True, refine_intrinsics: bool = False, min_span_deg: float = 5.0,
                        max_pnp_rms_px: float = 3.0, initial: GimbalModel | None = None,
-                       encoder_harmonics: int = 2, force_preloaded: tuple[bool, bool] = (False, False)) -> AxesResult:
+                       encoder_harmonics: int = 2, force_preloaded: tuple[bool, bool] = (False, False),
+                       flank_step: tuple[bool, bool] = (False, False),
+                       gear_min_span_deg: float = 90.0) -> AxesResult:
     """Calibrate the pan and tilt axes of one gimbal (step 2) from the views' readings as given.
 
     Parameters
@@ -362,6 +382,9 @@ def estimate_axes_once(camera: CameraModel, views: list[PatternView], patterns: 
     encoder_harmonics : Fourier terms of the periodic error of one horn turn estimated in the
         bundle (``AxisModel.encoder_fourier_ticks``; 0: none). The sweeps must cover a good part
         of a horn turn (the constant of the error is the zero, its mean over the sweep is not seen).
+    gear_min_span_deg : the gimbal gear's eccentricity (once per output turn,
+        ``AxisModel.gear_fourier_ticks``) is estimated when both sweeps span at least this much
+        of the axis and the data show it (chi-square test); a narrow sweep sees only its slope.
 
     Raises
     ------
@@ -449,20 +472,27 @@ def estimate_axes_once(camera: CameraModel, views: list[PatternView], patterns: 
                       uv_px=imgpts[j], ticks=(v.pan_ticks, v.tilt_ticks), approach=v.approach,
                       tag=SWEEP_TAGS.get(v.sweep, 0))
     appr = np.array([views[i].approach for i in used])
-    both = [bool(np.any(appr[:, a] > 0) and np.any(appr[:, a] < 0)) for a in range(2)]
+    # an axis's play is seen with both approaches, or (flank_step) past a loaded axis's flank change
+    both = [bool(np.any(appr[:, a] > 0) and np.any(appr[:, a] < 0)) or flank_step[a] for a in range(2)]
     state = GimbalState(model, 0)
     result_cov, names = None, []
     cam_out = camera
     if refine:
-        def solve(n_enc):
+        def solve(n_enc, gear):
             b = Bundle([camera], [state], [pattern_poses[pn] for pn in pattern_names], obs,
-                       refine_intrinsics=refine_intrinsics, refine_backlash=any(both), refine_encoder=n_enc)
+                       refine_intrinsics=refine_intrinsics, refine_backlash=any(both), refine_encoder=n_enc,
+                       refine_gear=gear)
             return b, b.solve()
 
-        b, res = solve(int(encoder_harmonics))
+        span = [np.degrees(np.ptp(all_ticks[:, k]) * nominal[k]) for k in range(2)]
+        gear = bool(min(span) >= gear_min_span_deg)
+        b, res = solve(int(encoder_harmonics), gear)
+        if gear and not parameters_significant(res, "gear"):
+            gear = False
+            b, res = solve(int(encoder_harmonics), gear)
         if encoder_harmonics and not parameters_significant(res, "enc"):
             encoder_harmonics = 0  # no periodic error the data can see: the simpler model
-            b, res = solve(0)
+            b, res = solve(0, gear)
         cams, gims, objs = b.state_at(res.x)
         model, back = gims[0]
         cam_out = cams[0]
@@ -477,6 +507,10 @@ def estimate_axes_once(camera: CameraModel, views: list[PatternView], patterns: 
             for ax, nm in ((model.pan, "pan"), (model.tilt, "tilt")):
                 idx = [res.names.index(f"g0.{nm}.enc{n}{cs}") for n in range(1, encoder_harmonics + 1) for cs in "cs"]
                 ax.encoder_fourier_sigma_ticks = np.sqrt(np.maximum(np.diag(res.cov)[idx], 0)).reshape(-1, 2).tolist()
+        if gear:
+            for ax, nm in ((model.pan, "pan"), (model.tilt, "tilt")):
+                idx = [res.names.index(f"g0.{nm}.gear{cs}") for cs in "cs"]
+                ax.gear_fourier_sigma_ticks = np.sqrt(np.maximum(np.diag(res.cov)[idx], 0)).tolist()
         preloaded = [False, False]
         for k in range(2):
             if force_preloaded[k]:

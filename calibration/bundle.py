@@ -244,6 +244,7 @@ class Bundle:
                  refine_backlash: bool | list[bool] = False,
                  refine_base: bool | list[bool] = False,
                  refine_encoder: int | list[int] = 0, encoder_prior_ticks: float = 3.0,
+                 refine_gear: bool | list[bool] = False, gear_prior_ticks: float = 2.0,
                  fixed_objects: set[int] | None = None,
                  refine_objects: bool = True):
         self.cameras = [CameraModel(c.K.copy(), c.dist.copy(), c.image_size) for c in cameras]
@@ -261,6 +262,12 @@ class Bundle:
         self.f_base = flags(refine_base, ng)
         self.n_enc = [int(v) for v in (refine_encoder if isinstance(refine_encoder, list | tuple) else [refine_encoder] * ng)]
         self.encoder_prior_ticks = float(encoder_prior_ticks)
+        # the gimbal gear's eccentricity (once per output turn; ISO 1328 runout: 0.01-0.04 deg,
+        # ~1.4 ticks at most at 3:1): [c, s] per axis, with its own prior
+        self.f_gear = flags(refine_gear, ng)
+        self.gear_prior_ticks = float(gear_prior_ticks)
+        self._gear0 = [np.array([(list(a.gear_fourier_ticks) or [0.0, 0.0]) for a in (g.model.pan, g.model.tilt)], float)
+                       for g in gimbals]
         self._enc0 = []
         for gi, g in enumerate(gimbals):  # start values padded to the refined number of harmonics
             e0 = []
@@ -300,6 +307,8 @@ class Bundle:
             if self.n_enc[gi]:
                 add(("enc", gi), [f"g{gi}.{ax}.enc{n}{cs}" for ax in ("pan", "tilt")
                                   for n in range(1, self.n_enc[gi] + 1) for cs in ("c", "s")])
+            if self.f_gear[gi]:
+                add(("gear", gi), [f"g{gi}.{ax}.gear{cs}" for ax in ("pan", "tilt") for cs in ("c", "s")])
             if self.f_base[gi]:
                 add(("base", gi), [f"g{gi}.base.{n}" for n in ("rx", "ry", "rz", "tx", "ty", "tz")])
         for o in range(len(objects)):
@@ -350,6 +359,10 @@ class Bundle:
             d = x[self.blocks[("enc", gi)]].reshape(2, ne, 2)
             pan = dataclasses.replace(pan, encoder_fourier_ticks=self._enc0[gi][0] + d[0])
             tilt = dataclasses.replace(tilt, encoder_fourier_ticks=self._enc0[gi][1] + d[1])
+        if self.f_gear[gi]:
+            d = self._gear0[gi] + x[self.blocks[("gear", gi)]].reshape(2, 2)
+            pan = dataclasses.replace(pan, gear_fourier_ticks=d[0].tolist())
+            tilt = dataclasses.replace(tilt, gear_fourier_ticks=d[1].tolist())
         back = g.backlash_rad.copy()
         if self.f_back[gi]:
             back = back + x[self.blocks[("back", gi)]]
@@ -433,6 +446,9 @@ class Bundle:
             if ne:
                 c = np.concatenate([e.ravel() for e in self._enc0[gi]]) + x[self.blocks[("enc", gi)]]
                 out.append(c / self.encoder_prior_ticks)
+        for gi, f in enumerate(self.f_gear):
+            if f:
+                out.append((self._gear0[gi].ravel() + x[self.blocks[("gear", gi)]]) / self.gear_prior_ticks)
         return np.concatenate(out) if out else np.zeros(0)
 
     def jacobian(self, x: np.ndarray) -> sp.csr_matrix:
@@ -538,7 +554,7 @@ class Bundle:
                 put(pts, c0 + 3 + k, JA[:, :, k])
         # gimbal columns: central differences of the frame poses
         for key in list(self.blocks):
-            if key[0] not in ("axes", "back", "base", "enc"):
+            if key[0] not in ("axes", "back", "base", "enc", "gear"):
                 continue
             gi = key[1]
             frames = np.flatnonzero((ob.gimbal == gi) & (ob.kind != FREE) & ((ob.kind == WORLD) | (key[0] != "base")))
@@ -565,6 +581,13 @@ class Bundle:
                 cols_all.append(np.arange(blk.start, blk.stop))
                 vals_all.append(np.full(k, 1.0 / self.encoder_prior_ticks))
                 n_prior += k
+        for gi, f in enumerate(self.f_gear):
+            if f:
+                blk = self.blocks[("gear", gi)]
+                rows_all.append(2 * N + n_prior + np.arange(4))
+                cols_all.append(np.arange(blk.start, blk.stop))
+                vals_all.append(np.full(4, 1.0 / self.gear_prior_ticks))
+                n_prior += 4
         rows = np.concatenate(rows_all) if rows_all else np.zeros(0, int)
         cols = np.concatenate(cols_all) if cols_all else np.zeros(0, int)
         vals = np.concatenate(vals_all) if vals_all else np.zeros(0)
@@ -585,7 +608,7 @@ class Bundle:
                 cset.append(self.blocks[("intr", c)])
             gi = ob.gimbal[f]
             if ob.kind[f] != FREE and gi >= 0:
-                for key in ("axes", "back", "enc"):
+                for key in ("axes", "back", "enc", "gear"):
                     if (key, gi) in self.blocks:
                         cset.append(self.blocks[(key, gi)])
                 if ob.kind[f] == WORLD and ("base", gi) in self.blocks:
@@ -603,6 +626,8 @@ class Bundle:
         S = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(2 * len(ob.frame), self.n))
         enc = [np.arange(self.blocks[("enc", gi)].start, self.blocks[("enc", gi)].stop)
                for gi, ne in enumerate(self.n_enc) if ne]
+        enc += [np.arange(self.blocks[("gear", gi)].start, self.blocks[("gear", gi)].stop)
+                for gi, f in enumerate(self.f_gear) if f]
         if enc:
             c = np.concatenate(enc)
             S = sp.vstack([S, sp.csr_matrix((np.ones(len(c)), (np.arange(len(c)), c)), shape=(len(c), self.n))]).tocsr()

@@ -78,9 +78,7 @@ class Capturer:
         """One sync read, kept in the history of the current move (time = middle of the read);
         (positions, state) or (None, state) when a servo did not answer."""
         t0 = self.now_ns()
-        s = self.bus.sync_read_state(list(ids))
-        if self.poll_cost_s:
-            self.tb.sleep(self.poll_cost_s)
+        s = self.read_on_wire(ids)
         t1 = self.now_ns()
         if not all(i in s.positions for i in ids):
             return None, s
@@ -89,6 +87,18 @@ class Capturer:
         self._hist[1].append(tuple(int(i) for i in ids))
         self._hist[2].append(pos)
         return pos, s
+
+    def read_on_wire(self, ids):
+        """One sync read. On simulated time it costs ``poll_cost_s``, half before the positions
+        are latched (the instruction on the wire) and half after (the status packets): the
+        positions hold at the middle of the read, as on a real bus, where the read itself takes
+        that long."""
+        if self.poll_cost_s:
+            self.tb.sleep(0.5 * self.poll_cost_s)
+        s = self.bus.sync_read_state(list(ids))
+        if self.poll_cost_s:
+            self.tb.sleep(0.5 * self.poll_cost_s)
+        return s
 
     def history(self, pan_id: int, tilt_id: int) -> TickHistory:
         """The (pan, tilt) reads since the last move began (reads that had both servos)."""
@@ -273,6 +283,67 @@ def capture_axis_views(cap: Capturer, g: GimbalIO, geo: PatternGeometry, *, n_st
     return views, plan
 
 
+def capture_wide_axis_views(cap: Capturer, g: GimbalIO, geos: dict[str, list[PatternGeometry]], show, *,
+                            pan_deg: tuple[float, float], tilt_deg: tuple[float, float], n_pan: int, n_tilt: int,
+                            grid_deg: tuple[float, float] = (0.0, 0.0), grid: int = 3,
+                            min_markers: int = 6) -> tuple[list[PatternView], dict]:
+    """The step-2 sweeps of one gimbal over wide ranges with several boards placed around it.
+
+    No range probing: the sweeps run over ``pan_deg`` / ``tilt_deg`` around the start pose (each
+    stop approached from both sides) and a stop where no board shows ``min_markers`` markers is
+    left out; a frame that shows several boards gives one view of each (so that neighbouring
+    boards share frames, and a board seen on both sides of a loaded tilt's flank change shows
+    the step there: calibration.balance). The grid of combined poses
+    (``grid`` x ``grid`` over +-``grid_deg``) stays on the board straight ahead. ``geos[sweep]``:
+    the boards up during that sweep (the first: the one straight ahead), ``show(sweep)`` puts
+    them up (the technician; boards of different sweeps may share marker ids).
+    """
+    ids_ = (g.pan_id, g.tilt_id)
+    start = cap.read_ticks(ids_)
+    views, seen = [], {}
+
+    def take(goals, appr, sweep):
+        ticks, mid, corners, f = cap.view(g, goals, approach=appr)
+        hist = cap.history(g.pan_id, g.tilt_id)
+        for geo in geos.get(sweep, geos["pan"][:1]):
+            if _count_known(mid, geo) < min_markers:
+                continue
+            seen[geo.name] = seen.get(geo.name, 0) + 1
+            views.append(PatternView(ticks[g.pan_id], ticks[g.tilt_id], mid, corners, sweep, geo.name,
+                                     appr, f.t_exposure_ns, hist))
+
+    for axis, name, (lo, hi), n in ((0, "pan", pan_deg, n_pan), (1, "tilt", tilt_deg, n_tilt)):
+        sid = ids_[axis]
+        stops = np.linspace(lo, hi, n)
+        show(name)
+        for d in (1, -1):
+            for a in stops[::d]:
+                appr = [1, 1]
+                appr[axis] = d
+                take({**start, sid: int(round(start[sid] + a * g.ticks_per_deg(axis)))}, tuple(appr), name)
+        cap.move(start)
+    if grid:
+        show("grid")
+        for a in np.linspace(-grid_deg[0], grid_deg[0], grid):
+            for b in np.linspace(-grid_deg[1], grid_deg[1], grid):
+                take({g.pan_id: int(round(start[g.pan_id] + a * g.ticks_per_deg(0))),
+                      g.tilt_id: int(round(start[g.tilt_id] + b * g.ticks_per_deg(1)))}, (1, 1), "grid")
+    cap.move(start)
+    for name in ("pan", "tilt"):
+        if not any(v.sweep == name for v in views):
+            raise EstimationError(f"{g.name}: no board seen during the {name} sweep; place the boards around the gimbal")
+    plan = {"start_ticks": [int(start[i]) for i in ids_], "n_views": len(views), "views_per_board": seen,
+            "range_deg": {nm: [float(min(_sweep_deg(v, start, g, k) for v in views if v.sweep == nm)),
+                               float(max(_sweep_deg(v, start, g, k) for v in views if v.sweep == nm))]
+                          for k, nm in ((0, "pan"), (1, "tilt"))}}
+    return views, plan
+
+
+def _sweep_deg(v: PatternView, start: dict[int, int], g: GimbalIO, axis: int) -> float:
+    t = v.pan_ticks if axis == 0 else v.tilt_ticks
+    return round((t - start[g.pan_id if axis == 0 else g.tilt_id]) / g.ticks_per_deg(axis), 1)
+
+
 # ---------------------------------------------------------------------- step 3
 def find_object(cap: Capturer, g: GimbalIO, geo: PatternGeometry, start: dict[int, int], *,
                 pan_deg=(-60, 60), tilt_deg=(-30, 10), step_deg: float = 12.0, min_markers: int = 3):
@@ -416,9 +487,7 @@ def capture_time_offset_sweep(cap: Capturer, g: GimbalIO, geo: PatternGeometry, 
             still = 0
             while cap.tb.monotonic() < t_end and still < 5:
                 t0 = cap.now_ns()
-                s = cap.bus.sync_read_state(list(ids_))
-                if cap.poll_cost_s:
-                    cap.tb.sleep(cap.poll_cost_s)
+                s = cap.read_on_wire(ids_)
                 t1 = cap.now_ns()
                 if all(i in s.positions for i in ids_):
                     p = (s.positions[g.pan_id], s.positions[g.tilt_id])

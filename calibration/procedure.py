@@ -10,7 +10,8 @@ and reads the simulator's truth rig only after every estimate is made, to score 
 Conventions written into the rig file (see :mod:`calibration.axes` and :mod:`calibration.crane`):
 gimbal base frame with z along the pan axis, x along the tilt axis at home (orthogonalised),
 origin on the pan axis at the foot of the common perpendicular with the tilt axis; home
-(θ = 0) = the encoder readings at the middle of the step-2 sweeps; crane frame z = slewing
+(θ = 0) = the encoder readings at the middle of the step-2 sweeps (with the boards around the
+gimbal: the sweeps' start pose); crane frame z = slewing
 axis (up), x = boom direction at slew 0, origin where the slewing axis meets the floor z = 0.
 """
 
@@ -60,6 +61,20 @@ class ProcedureSettings:
     axis_stops: int = 15
     axis_max_deg: float = 27.0
     axis_grid: int = 3
+    #: extra step-2 boards put up around each gimbal (2 m away, facing it) so the sweeps span wide
+    #: angles (the encoder's periodic error over more than a horn turn, the gear's eccentricity,
+    #: well-conditioned axis lines); each board's pose is an unknown of the bundle. For the pan
+    #: sweep at these azimuths [deg] (level with the camera), then moved for the tilt sweep to
+    #: these elevations [deg] (straight ahead). Both empty: the one board straight ahead and
+    #: sweeps as far as it stays in view (probed, up to axis_max_deg).
+    axis_pan_boards: tuple = (-70.0, -40.0, 40.0, 70.0)
+    axis_tilt_boards: tuple = (-44.0, -26.0, 26.0, 40.0, 54.0, 68.0)
+    axis_pan_deg: tuple = (-80.0, 80.0)  # +-240 deg of horn (3:1)
+    #: up past the balance angle of a gravity-loaded tilt (+40..+55 deg on the virtual rig), where
+    #: its gear changes flank: the step there is its dead band (calibration.balance)
+    axis_tilt_deg: tuple = (-48.0, 70.0)
+    axis_pan_stops: int = 33
+    axis_tilt_stops: int = 31
     cross_offsets_deg: tuple = ((0, 0), (-4, -2), (4, 2), (-4, 3), (4, -3))
     crane_slew_stops: int = 17
     crane_lift_stops: int = 13
@@ -69,7 +84,8 @@ class ProcedureSettings:
 
     @classmethod
     def fast(cls) -> ProcedureSettings:
-        return cls(intrinsics_views=8, axis_stops=8, axis_max_deg=20.0, axis_grid=2,
+        return cls(intrinsics_views=8, axis_stops=8, axis_max_deg=20.0, axis_grid=2, axis_pan_boards=(),
+                   axis_tilt_boards=(),
                    cross_offsets_deg=((0, 0), (-4, -2), (4, 2)), crane_slew_stops=10, crane_lift_stops=10)
 
 
@@ -168,6 +184,12 @@ class PromptStage:
         if names:
             self._ask(f"make only these objects visible to the cameras: {', '.join(names)}")
 
+    def place_board_around(self, gimbal: str, name: str, board, azimuth_deg: float, elevation_deg: float,
+                           distance_m: float = 2.0) -> None:
+        self._ask(f"put up the board {name} ({board.spec()}) about {distance_m:.1f} m from {gimbal}, facing it, "
+                  f"{azimuth_deg:+.0f} deg to the left and {elevation_deg:+.0f} deg up from its home view; "
+                  "fix it (it must not move during the sweeps)")
+
     def hold_board_in_front(self, cam: str, board, T_cam_board, name: str = "calib_board") -> None:
         d = T_cam_board[2, 3]
         self._ask(f"hold the {board.spec()} board about {d:.1f} m in front of {cam}, tilted, at a new image region")
@@ -258,6 +280,7 @@ class CalibrationSession:
         self.homing: dict = {}
         self.camera_time_offsets: dict = {} if initial is None else dict(initial.camera_time_offsets)
         self.time_offset_results: dict = {}
+        self.flank_checks: dict = {}  # per gimbal: the preloaded tilt's dead band from its flank change
         self.lens_choice: dict = {}
         self._set_stamp_offsets()
         if initial is not None:  # the rig file's play: a free axis has backlash and no gravity flank
@@ -271,6 +294,20 @@ class CalibrationSession:
 
         self.axis_board = vb.large_axis_pattern()
         self.geo = PatternGeometry.from_board("large", self.axis_board)
+        # the extra step-2 boards: 12 markers each, ids after the large pattern's (DICT_4X4_250: 8
+        # fit); the pan sweep's (landscape) and the tilt sweep's (portrait) are never up together
+        for what, v in (("pan", self.s.axis_pan_boards), ("tilt", self.s.axis_tilt_boards)):
+            if len(v) > 8:
+                raise EstimationError(f"at most 8 extra step-2 boards per sweep fit the marker ids; {len(v)} {what} boards asked for")
+        self.extra_boards = {
+            "pan": [(f"pan_board{k + 1}", vb.large_axis_pattern(148 + 12 * k, 4, 3), az, 0.0)
+                    for k, az in enumerate(self.s.axis_pan_boards)],
+            "tilt": [(f"tilt_board{k + 1}", vb.large_axis_pattern(148 + 12 * k, 3, 4), 0.0, el)
+                     for k, el in enumerate(self.s.axis_tilt_boards)]}
+        self.sweep_geos = {k: [self.geo] + [PatternGeometry.from_board(n, b) for n, b, _, _ in v]
+                           for k, v in self.extra_boards.items()}
+        self.geos = [self.geo] + self.sweep_geos["pan"][1:] + self.sweep_geos["tilt"][1:]
+        self.wide_step2 = bool(self.s.axis_pan_boards or self.s.axis_tilt_boards)
         self.cross_board = vb.CalibrationCross()
         self.cross = PatternGeometry.from_board("cross", self.cross_board)
         self.tip_board = vb.crane_tip_board()
@@ -379,13 +416,12 @@ class CalibrationSession:
 
         def run():
             self.axes, self.plans = [], []
-            self.bar.total += 2 * (4 * self.s.axis_stops + self.s.axis_grid**2 + 22)
+            if self.wide_step2:
+                self.bar.total += 2 * (2 * self.s.axis_pan_stops + 2 * self.s.axis_tilt_stops + self.s.axis_grid**2)
+            else:
+                self.bar.total += 2 * (4 * self.s.axis_stops + self.s.axis_grid**2 + 22)
             for c, g in enumerate(self.gios):
-                self.cap.activate([g.source], self.all_sources)
-                self.stage.show([f"axis_pattern_{g.name}"])
-                self.cap.move(self.start_ticks[c])
-                views, plan = capture_axis_views(self.cap, g, self.geo, n_stops=self.s.axis_stops,
-                                                 max_deg=self.s.axis_max_deg, grid=self.s.axis_grid)
+                views, plan = self.capture_step2(c)
                 init = None
                 lim = ((-np.radians(170), np.radians(170)), (-np.radians(60), np.radians(75)))
                 if self.initial is not None:
@@ -393,8 +429,10 @@ class CalibrationSession:
                     lim = (gi.pan.limits_rad, gi.tilt.limits_rad)
                     if use_initial:
                         init = gi
-                a = estimate_axes(self.cams[c], views, [self.geo], gimbal=g.name, servo_ids=(g.pan_id, g.tilt_id),
-                                  gear_ratio=g.gear_ratio, limits_rad=lim, initial=init,
+                # home: the start pose when the sweeps are not symmetric about it (the wide plan)
+                zero = tuple(float(t) for t in plan["start_ticks"]) if self.wide_step2 and init is None else None
+                a = estimate_axes(self.cams[c], views, self.geos, gimbal=g.name, servo_ids=(g.pan_id, g.tilt_id),
+                                  gear_ratio=g.gear_ratio, limits_rad=lim, initial=init, zero_ticks=zero,
                                   stamp_offset_ns=self._stamp_offset_ns(c))
                 a.model.camera = self.cam_names[c]
                 self.axes.append(a)
@@ -408,6 +446,31 @@ class CalibrationSession:
                          f"reading scatter [deg] {a.reading_choice}")
             self.models = [a.model for a in self.axes]
         self._timed("axes", run)
+
+    def capture_step2(self, c: int) -> tuple[list, dict]:
+        """Step 2's views of gimbal ``c``: the boards put up around it (``axis_boards``), else the
+        one board straight ahead with probed ranges."""
+        g = self.gios[c]
+        self.cap.activate([g.source], self.all_sources)
+        self.stage.show([f"axis_pattern_{g.name}"])
+        self.cap.move(self.start_ticks[c])
+        if not self.wide_step2:
+            return capture_axis_views(self.cap, g, self.geo, n_stops=self.s.axis_stops,
+                                      max_deg=self.s.axis_max_deg, grid=self.s.axis_grid)
+        from calibration.capture import capture_wide_axis_views
+
+        def show(sweep: str) -> None:  # the technician puts up (moves) the boards of this sweep
+            names = [f"axis_pattern_{g.name}"]
+            for n, b, az, el in self.extra_boards.get(sweep, []):
+                names.append(f"{n}_{g.name}")
+                if hasattr(self.stage, "place_board_around"):
+                    self.stage.place_board_around(g.name, names[-1], b, az, el)
+            self.stage.show(names)
+
+        grid_deg = (0.6 * self.s.axis_max_deg, 0.4 * self.s.axis_max_deg)
+        return capture_wide_axis_views(self.cap, g, self.sweep_geos, show, pan_deg=self.s.axis_pan_deg,
+                                       tilt_deg=self.s.axis_tilt_deg, n_pan=self.s.axis_pan_stops,
+                                       n_tilt=self.s.axis_tilt_stops, grid_deg=grid_deg, grid=self.s.axis_grid)
 
     def _stamp_offset_ns(self, c: int) -> int:
         """Camera c's stamp delay on its true mid-exposure [ns] (0 until the time-offset step ran)."""
@@ -491,16 +554,22 @@ class CalibrationSession:
             raise EstimationError("the joint refinement needs the data of steps 2 and 3 from this session")
 
         def run():
+            import dataclasses
+
             from calibration.tick_history import with_effective_ticks
 
             for c in range(len(self.gios)):  # the step-2 readings at the exposures as now known
                 free = tuple(not p for p in self.axes[c].preloaded)
                 self.plans[c]["views"] = [with_effective_ticks(v, free, self._stamp_offset_ns(c))
                                           for v in self.plans[c]["views"]]
-            data = [GimbalData(c, self.ext[c].model, self.axes[c].backlash_rad, self.plans[c]["views"], [self.geo],
-                               self.axes[c].pattern_poses, self.cross_views[c],
-                               refine_backlash=bool(np.any(self.axes[c].backlash_rad != 0)))
-                    for c in range(len(self.gios))]
+            data = []
+            for c, a in enumerate(self.axes):
+                back, cross = np.array(a.backlash_rad, float), self.cross_views[c]
+                if a.flank_change is not None:  # the tilt's dead band: its flank per view as in step 2
+                    back[1] = a.approach_offset_rad[1]
+                    cross = [dataclasses.replace(v, approach=(v.approach[0], 0)) for v in cross]
+                data.append(GimbalData(c, self.ext[c].model, back, self.plans[c]["views"], self.geos,
+                                       a.pattern_poses, cross, refine_backlash=bool(np.any(back != 0))))
             self.ref = joint_refine(self.cams, data, self.cross, self.board_views or None,
                                     refine_intrinsics=self.s.refine_intrinsics)
             self.cams = list(self.ref.cameras)
@@ -586,10 +655,23 @@ class CalibrationSession:
             for k, ax in enumerate((g.pan, g.tilt)):
                 ax.backlash_rad = float(self.backlash[c][k])
                 ax.backlash_sigma_rad = float(sig_ref.get(f"g{c}.{('pan', 'tilt')[k]}.backlash", a.backlash_sigma_rad[k]))
+            if a.flank_change is not None:  # the preloaded tilt's dead band (gravity_balance uses it)
+                step = self.ref.backlash_rad[c][1] if self.ref is not None else a.approach_offset_rad[1]
+                g.tilt.backlash_rad = abs(float(step))
             if a.preloaded[1] and not np.allclose(g.T_world_gimbal, np.eye(4)):
                 # up = the crane's slewing axis when step 4 ran, else the world (cross) z
                 up = self.T_world_crane[:3, 2] if self.T_world_crane is not None else np.array([0.0, 0.0, 1.0])
                 g.tilt.gravity_flank = gravity_flank(g, -(g.T_world_gimbal[:3, :3].T @ up))
+                if a.flank_change is not None:  # the step's sign against the one the geometry predicts
+                    o = float(a.approach_offset_rad[1])
+                    ok = int(np.sign(o)) == -a.model.tilt.sign * g.tilt.gravity_flank
+                    self.flank_checks[name] = {"dead_band_deg": float(np.degrees(g.tilt.backlash_rad)),
+                                               "sigma_deg": float(np.degrees(g.tilt.backlash_sigma_rad)),
+                                               "change_at_tilt_deg": float(np.degrees(
+                                                   a.model.tilt.ticks_to_rad(a.flank_change.ticks))),
+                                               "sign_agrees_with_geometry": bool(ok)}
+                    if not ok:
+                        self.log(f"{name}: the tilt's flank change has the sign the geometry does not predict")
 
     # ------------------------------------------------------------------ outputs
     def result(self, what: str = "steps") -> ProcedureResult:
@@ -614,6 +696,8 @@ class CalibrationSession:
         res = ProcedureResult(rig, self.intr, self.axes, self.ext, self.ref, self.crane, dict(self.timings), self.plans,
                               board_views=self.board_views)
         res.summary = summarize(res)
+        if self.flank_checks:
+            res.summary["tilt_flank_change"] = dict(self.flank_checks)
         if self.lens_choice:
             res.summary["lens_model"] = {k: v["model"] for k, v in self.lens_choice.items()}
             res.summary["lens_model_reason"] = {k: v["reason"] for k, v in self.lens_choice.items()}
@@ -713,7 +797,9 @@ def write_outputs(res: ProcedureResult, out: str | Path, report_dir: str | Path 
 
     for name, bl in (backlash or {}).items():
         g = res.rig.gimbals[name]
-        g.pan.backlash_rad, g.tilt.backlash_rad = (float(v) for v in np.asarray(bl, float))
+        for ax, v in zip((g.pan, g.tilt), np.asarray(bl, float), strict=True):
+            if not ax.gravity_flank:  # a preloaded axis keeps the dead band of its flank change
+                ax.backlash_rad = float(v)
     path = res.rig.save(out)
     files = {"rig": str(path)}
     extra = {"summary": res.summary}

@@ -114,14 +114,16 @@ def joint_refine(cameras: list[CameraModel], gimbals: list[GimbalData], cross: P
     # the periodic-error terms step 2 found are refined too: alone they trade against the focal
     # length (a scale error of the angles); with the step-1 views here they cannot
     n_enc = [len(g.model.pan.encoder_fourier_ticks) for g in gimbals]
+    gear = [bool(g.model.pan.gear_fourier_ticks) for g in gimbals]  # step 2 saw the gear's eccentricity
     b = Bundle(cameras, states, objects, obs, refine_intrinsics=refine_intrinsics,
                refine_backlash=[g.refine_backlash for g in gimbals], refine_base=True, fixed_objects={0},
-               refine_encoder=n_enc)
+               refine_encoder=n_enc, refine_gear=gear)
     sol = b.solve(max_nfev=max_nfev)
     if any(n_enc) and not parameters_significant(sol, "enc"):  # the simpler model when the data see no periodic error
         n_enc = [0] * len(n_enc)
         b = Bundle(cameras, states, objects, obs, refine_intrinsics=refine_intrinsics,
-                   refine_backlash=[g.refine_backlash for g in gimbals], refine_base=True, fixed_objects={0})
+                   refine_backlash=[g.refine_backlash for g in gimbals], refine_base=True, fixed_objects={0},
+                   refine_gear=gear)
         sol = b.solve(max_nfev=max_nfev)
     cams, gims, _ = b.state_at(sol.x)
     rn = np.linalg.norm(sol.residuals_px, axis=1)
@@ -138,6 +140,8 @@ def joint_refine(cameras: list[CameraModel], gimbals: list[GimbalData], cross: P
             if n_enc[gi]:
                 ax.encoder_fourier_sigma_ticks = [[sig[f"g{gi}.{nm}.enc{n}{cs}"] for cs in "cs"]
                                                   for n in range(1, n_enc[gi] + 1)]
+            if gear[gi]:
+                ax.gear_fourier_sigma_ticks = [sig[f"g{gi}.{nm}.gear{cs}"] for cs in "cs"]
     return RefineResult(cams, [g for g, _ in gims], [bk for _, bk in gims], b, sol, rms, npts, sig)
 
 

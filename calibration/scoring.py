@@ -130,15 +130,41 @@ def true_periodic_error_ticks(servo_truth: dict, offset_ticks: float, n_max: int
     return out.tolist()
 
 
+def true_gear_error_ticks(servo_truth: dict, offset_ticks: float) -> list[float]:
+    """The simulator's gimbal-gear eccentricity (once per output turn) as ``AxisModel.gear_fourier_ticks``
+    (scoring only); ``[]`` when it has none. The output runs ahead of the horn by it: it enters
+    the reading's model with the opposite sign, as the pinion's does."""
+    ratio = float(servo_truth["gear_ratio"])
+    rpt = 2 * np.pi / (4096 * ratio)
+    out = np.zeros(2)
+    w_off = 2 * np.pi * offset_ticks / (4096 * ratio)
+    terms = [e for e in servo_truth.get("eccentricity", []) if abs(e["cycles_per_output_turn"] - 1.0) < 1e-9]
+    for e in terms:
+        a, ph = -e["amplitude_rad"] / rpt, e["phase_rad"]
+        out += (a * np.sin(ph - w_off), a * np.cos(ph - w_off))
+    return out.tolist() if terms else []
+
+
 def error_model_errors(rig, truth, imperfections: dict, *, span_deg=(25.0, 20.0)) -> dict:
     """Backlash and periodic-error recovery (``backlash_error_deg``, ``encoder_error_residual_deg``).
 
-    ``truth`` must carry the true periodic error (:func:`true_periodic_error_ticks`). A free axis's
-    backlash is compared with the truth; a preloaded one (gravity) shows no play at rest, which is
-    what its rig file says (0): its true dead band is listed, not scored. The periodic error is
-    compared over the calibrated span around home, its constant removed (that is the zero's).
+    ``truth`` must carry the true periodic error (:func:`true_periodic_error_ticks`) and the gear's
+    eccentricity (:func:`true_gear_error_ticks`). A free axis's backlash is compared with the
+    truth (``backlash_error_deg``); a preloaded one (gravity) has no play at rest, and its rig file
+    gives its dead band only when the calibration saw the flank change (``gravity_balance``):
+    that is ``preloaded_backlash_error_deg`` (None when no preloaded axis has one). The periodic
+    error is compared over the calibrated span around home, its constant removed (that is the
+    zero's): ``encoder_error_residual_deg`` the horn's terms (encoder and pinion, as before the
+    gear model), ``encoder_gear_error_residual_deg`` with the gimbal gear's eccentricity too.
     """
-    per_axis, back_err, enc_res = {}, [], []
+    import dataclasses
+
+    per_axis, back_err, pre_err, enc_res, all_res = {}, [], [], [], []
+
+    def resid(a, t, ticks):
+        d = (a.encoder_error_ticks(ticks) - t.encoder_error_ticks(ticks)) * t.rad_per_tick
+        return float(np.degrees(np.sqrt(np.mean((d - d.mean()) ** 2))))
+
     for name, g in rig.gimbals.items():
         tg = truth.gimbals[name]
         for nm, span in (("pan", span_deg[0]), ("tilt", span_deg[1])):
@@ -146,17 +172,24 @@ def error_model_errors(rig, truth, imperfections: dict, *, span_deg=(25.0, 20.0)
             st = imperfections["servos"][str(t.servo_id)]
             preloaded = bool(st.get("gravity_preload"))
             ticks = t.zero_ticks + np.linspace(-span, span, 201) / np.degrees(t.rad_per_tick)
-            d = (a.encoder_error_ticks(ticks) - t.encoder_error_ticks(ticks)) * t.rad_per_tick
-            res = float(np.degrees(np.sqrt(np.mean((d - d.mean()) ** 2))))
+            res = resid(dataclasses.replace(a, gear_fourier_ticks=[]), dataclasses.replace(t, gear_fourier_ticks=[]), ticks)
+            res_all = resid(a, t, ticks)
             enc_res.append(res)
+            all_res.append(res_all)
             true_b = float(np.degrees(st["backlash_rad"]))
             row = {"backlash_deg": float(np.degrees(a.backlash_rad)), "backlash_sigma_deg": float(np.degrees(a.backlash_sigma_rad)),
                    "true_backlash_deg": true_b, "preloaded_true": preloaded, "gravity_flank": a.gravity_flank,
-                   "encoder_residual_deg": res,
+                   "encoder_residual_deg": res, "encoder_gear_residual_deg": res_all,
+                   "gear_model": bool(a.gear_fourier_ticks),
                    "encoder_uncorrected_deg": float(np.degrees(np.std(t.encoder_error_ticks(ticks)) * t.rad_per_tick))}
             if not preloaded:
                 row["backlash_error_deg"] = abs(row["backlash_deg"] - true_b)
                 back_err.append(row["backlash_error_deg"])
+            elif a.backlash_rad > 0:
+                row["backlash_error_deg"] = abs(row["backlash_deg"] - true_b)
+                pre_err.append(row["backlash_error_deg"])
             per_axis[f"{name}.{nm}"] = row
     return {"backlash_error_deg": max(back_err) if back_err else None,
-            "encoder_error_residual_deg": max(enc_res), "error_models": per_axis}
+            "preloaded_backlash_error_deg": max(pre_err) if pre_err else None,
+            "encoder_error_residual_deg": max(enc_res), "encoder_gear_error_residual_deg": max(all_res),
+            "error_models": per_axis}

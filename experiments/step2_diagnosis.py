@@ -6,7 +6,12 @@ periodic error) with the true angles at the frame's mid-exposure. What is left i
 step-2 model must explain: the gear play (flank per approach), hunting and settling at rest,
 eccentricity. Truth is read here only (an experiment), never in calibration/.
 
-    python -m experiments.step2_diagnosis [--gimbal gimbal0] [--fast] [--json]
+    python -m experiments.step2_diagnosis [--gimbal gimbal0] [--full] [--out F.json]
+    python -m experiments.step2_diagnosis --estimate [--gimbal gimbal0] [--single-board]
+
+``--estimate``: step 2 alone on the lock-step clock (the true intrinsics, so that step 1 is not
+mixed in), its axis lines and periodic error scored against the truth as ``calibrate all --sim``
+scores them (5 x 5 readings over +-25 / +-20 deg around home).
 """
 
 from __future__ import annotations
@@ -18,7 +23,6 @@ import numpy as np
 
 
 def diagnose(gimbal: str = "gimbal0", fast: bool = True, pickle_to: str | None = None) -> dict:
-    from calibration.capture import capture_axis_views
     from calibration.procedure import ProcedureSettings
     from experiments.virtual_calibration import truth_with_error_models, virtual_session
 
@@ -30,8 +34,7 @@ def diagnose(gimbal: str = "gimbal0", fast: bool = True, pickle_to: str | None =
         sess.cap.activate([g.source], sess.all_sources)
         sess.stage.show([f"axis_pattern_{g.name}"])
         sess.cap.move(sess.start_ticks[c])
-        views, plan = capture_axis_views(sess.cap, g, sess.geo, n_stops=s.axis_stops, max_deg=s.axis_max_deg,
-                                         grid=s.axis_grid)
+        views, plan = sess.capture_step2(c)
         truth, imperf = truth_with_error_models(vr)
         cam = g.source.name
         frames = {f.t_stamp_ns: f for f in vr.truth.frames(cam)}
@@ -76,13 +79,76 @@ def diagnose(gimbal: str = "gimbal0", fast: bool = True, pickle_to: str | None =
     return out
 
 
+def score_step2(gimbal: str = "gimbal0", settings=None, span_deg=(25.0, 20.0), pickle_to: str | None = None,
+                rig_yaml=None) -> dict:
+    """Step 2 of one gimbal alone (true intrinsics, lock-step clock), scored against the truth."""
+    from calibration.axes import estimate_axes
+    from calibration.procedure import ProcedureSettings
+    from calibration.scoring import axis_errors
+    from experiments.virtual_calibration import truth_with_error_models, virtual_session
+
+    s = settings or ProcedureSettings()
+    sess, vr = virtual_session(s, show_progress=False, lockstep=True, rig_yaml=rig_yaml)
+    try:
+        c = sess.gimbal_names.index(gimbal)
+        g = sess.gios[c]
+        truth, imperf = truth_with_error_models(vr)
+        cam = truth.cameras[g.source.name]
+        views, plan = sess.capture_step2(c)
+        zero = tuple(float(t) for t in plan["start_ticks"]) if sess.wide_step2 else None
+        if pickle_to:
+            import pickle
+
+            with open(pickle_to, "wb") as fh:
+                pickle.dump({"views": views, "plan": plan, "camera": cam, "geos": sess.geos, "truth": truth,
+                             "imperfections": imperf, "zero": zero, "ids": (g.pan_id, g.tilt_id),
+                             "frames": {f.t_stamp_ns: f for f in vr.truth.frames(g.source.name)}}, fh)
+        a = estimate_axes(cam, views, sess.geos, gimbal=gimbal, servo_ids=(g.pan_id, g.tilt_id),
+                          gear_ratio=g.gear_ratio, zero_ticks=zero)
+    finally:
+        sess.close()
+    tm = truth.gimbals[gimbal]
+    kp, kt = (1.0 / np.degrees(ax.rad_per_tick) for ax in (tm.pan, tm.tilt))
+    ticks = np.array([[tm.pan.zero_ticks + x * kp, tm.tilt.zero_ticks + y * kt]
+                      for x in np.linspace(-span_deg[0], span_deg[0], 5) for y in np.linspace(-span_deg[1], span_deg[1], 5)])
+    out = {"gimbal": gimbal, "plan": plan, "rms_px": a.rms_px, "n_views": a.n_views, "preloaded": list(a.preloaded),
+           "backlash_deg": np.degrees(a.backlash_rad).tolist(), **axis_errors(a.model, tm, ticks)}
+    for nm, span, k in (("pan", span_deg[0], kp), ("tilt", span_deg[1], kt)):
+        ae, at = getattr(a.model, nm), getattr(tm, nm)
+        tk = at.zero_ticks + np.linspace(-span, span, 201) * k
+        d = (ae.encoder_error_ticks(tk) - at.encoder_error_ticks(tk)) * at.rad_per_tick
+        out[f"{nm}_encoder_residual_deg"] = float(np.degrees(np.std(d)))
+        out[f"{nm}_encoder_fourier_ticks"] = {"est": np.round(ae.encoder_fourier_ticks, 3).tolist(),
+                                              "true": np.round(at.encoder_fourier_ticks, 3).tolist()}
+    fc = a.flank_change
+    out["tilt_flank_change"] = None if fc is None else {
+        "at_tilt_deg": float(np.degrees(a.model.tilt.ticks_to_rad(fc.ticks))), "dead_band_deg": float(np.degrees(abs(
+            a.approach_offset_rad[1]))), "sigma_deg": float(np.degrees(a.backlash_sigma_rad[1])),
+        "true_dead_band_deg": float(np.degrees(imperf["servos"][str(g.tilt_id)]["backlash_rad"])),
+        "scatter_with_without_deg": [float(np.degrees(fc.rms_rad)), float(np.degrees(fc.rms_without_rad))]}
+    # the pan axis in the camera frame at home-tilt readings -20, 0, +20 deg (where the error is)
+    out["pan_direction_deg_at_tilt"] = {f"{y:+.0f}": axis_errors(a.model, tm, np.array([[tm.pan.zero_ticks, tm.tilt.zero_ticks
+                                                                                         + y * kt]]))["pan_direction_deg"]
+                                        for y in (-20.0, 0.0, 20.0)}
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--gimbal", default="gimbal0")
     ap.add_argument("--full", action="store_true")
     ap.add_argument("--out")
     ap.add_argument("--pickle", help="also keep the views and their truth here (offline analysis)")
+    ap.add_argument("--estimate", action="store_true", help="step 2 alone, its estimate scored against the truth")
+    ap.add_argument("--single-board", action="store_true", help="with --estimate: the one board straight ahead")
+    ap.add_argument("--rig-yaml", help="with --estimate: another virtual rig (e.g. one imperfection switched off)")
     a = ap.parse_args()
+    if a.estimate:
+        from calibration.procedure import ProcedureSettings
+
+        s = ProcedureSettings(axis_pan_boards=(), axis_tilt_boards=()) if a.single_board else ProcedureSettings()
+        print(json.dumps(score_step2(a.gimbal, s, pickle_to=a.pickle, rig_yaml=a.rig_yaml), indent=1, default=float))
+        return
     res = diagnose(a.gimbal, fast=not a.full, pickle_to=a.pickle)
     if a.out:
         with open(a.out, "w") as fh:

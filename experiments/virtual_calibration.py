@@ -52,16 +52,39 @@ def calibrate_virtual_rig(settings: ProcedureSettings | None = None, *, seed: in
     return res
 
 
+def resting_flank_offset_rad(servo, zero_phys_ticks: float) -> float:
+    """Where a gravity-loaded gear's output rests at home relative to the middle of its dead band
+    [rad, servo output direction]: half the dead band towards gravity's pull (0 without a load)."""
+    import numpy as np
+
+    gear = servo.gear
+    if gear.gravity_accel_fn is None or not gear.backlash_rad:
+        return 0.0
+    return 0.5 * gear.backlash_rad * float(np.sign(gear.gravity_accel_fn(gear.input_rad(float(zero_phys_ticks)))))
+
+
 def truth_with_error_models(virtual_rig):
-    """(truth rig with the true once-per-horn-turn error on its axes, the drawn imperfections);
-    scoring only, after every estimate."""
-    from calibration.scoring import true_periodic_error_ticks
+    """(truth rig with the true error models on its axes, the drawn imperfections); scoring only,
+    after every estimate.
+
+    On each axis: the once-per-horn-turn error (encoder and pinion) and the gimbal gear's
+    eccentricity. A gravity-loaded axis's zero is moved to the flank its output rests on at home
+    (the truth's geometry has it in the middle of the dead band): at rest the angle of a reading
+    is then the physical one, as the rig file's convention for a preloaded axis has it (its zero
+    on the loaded flank). Without it a preloaded tilt's half dead band (0.07-0.09 deg here) shows
+    as an error of the tilt zero and of the pan axis's direction in the camera frame."""
+    from calibration.scoring import true_gear_error_ticks, true_periodic_error_ticks
     from hardware.sim.virtual_rig import _encoder_offset_ticks
 
     truth = virtual_rig.truth_rig()
     imperf = virtual_rig.imperfections_truth()
     for name, tg in virtual_rig.gimbals.items():
-        for ax, servo in ((truth.gimbals[name].pan, tg.pan_servo), (truth.gimbals[name].tilt, tg.tilt_servo)):
+        for ax, servo, zero_phys in ((truth.gimbals[name].pan, tg.pan_servo, tg.model.pan.zero_ticks),
+                                     (truth.gimbals[name].tilt, tg.tilt_servo, tg.model.tilt.zero_ticks)):
             ax.encoder_fourier_ticks = true_periodic_error_ticks(imperf["servos"][str(ax.servo_id)],
                                                                   _encoder_offset_ticks(servo))
+            ax.gear_fourier_ticks = true_gear_error_ticks(imperf["servos"][str(ax.servo_id)],
+                                                          _encoder_offset_ticks(servo))
+            # theta = sign (p - E - zero) rpt; the output at rest is off the dead band's middle by o
+            ax.zero_ticks -= resting_flank_offset_rad(servo, zero_phys) / ax.rad_per_tick
     return truth, imperf

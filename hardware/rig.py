@@ -92,7 +92,8 @@ def _axis_keys() -> set[str]:
 
 
 #: calibrated error models of an axis, passed to AxisModel as written (it validates them)
-_AXIS_MODEL_EXTRA = ("backlash_sigma_rad", "gravity_flank", "encoder_fourier_ticks", "encoder_fourier_sigma_ticks")
+_AXIS_MODEL_EXTRA = ("backlash_sigma_rad", "gravity_flank", "encoder_fourier_ticks", "encoder_fourier_sigma_ticks",
+                     "gear_fourier_ticks", "gear_fourier_sigma_ticks")
 
 
 def _axis(d: Any, where: str) -> AxisModel:

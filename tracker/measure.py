@@ -297,6 +297,7 @@ def rig_for_models(rig, config):
         for g in rig.gimbals.values():
             for a in (g.pan, g.tilt):
                 a.encoder_fourier_ticks, a.encoder_fourier_sigma_ticks = [], []
+                a.gear_fourier_ticks, a.gear_fourier_sigma_ticks = [], []
     if not config.lens_model:
         rig.cameras = {k: CameraModel(c.K, np.asarray(c.dist, float)[:5], c.image_size) for k, c in rig.cameras.items()}
     return rig

@@ -460,16 +460,18 @@ def crane_tip_board() -> MarkerBoard:
     return MarkerBoard()
 
 
-def large_axis_pattern(first_id: int = 100) -> MarkerBoard:
+def large_axis_pattern(first_id: int = 100, cols: int = 8, rows: int = 6) -> MarkerBoard:
     """A 1.2 x 0.9 m flat pattern of 8 x 6 markers (0.10 m, ids 100..147) for gimbal-axis calibration.
 
-    Cell 0.1/6 m; margins 5 and 4 cells, pitch 8 cells (gap 2 cells = 33 mm).
+    Cell 0.1/6 m; margins 5 and 4 cells, pitch 8 cells (gap 2 cells = 33 mm). ``cols`` x ``rows``
+    other than 8 x 6: a smaller sheet of the same layout (the extra boards placed around a gimbal
+    so its sweeps span wide angles; ids ``first_id`` .. ``first_id + cols * rows - 1``).
     """
     cell = 0.1 / 6
     return MarkerBoard(
-        size_m=(72 * cell, 54 * cell),
+        size_m=((10 + (cols - 1) * 8 + 6) * cell, (8 + (rows - 1) * 8 + 6) * cell),
         marker_m=0.1,
-        markers=_grid_layout(8, 6, first_id, 5, 4, 8, cell),
+        markers=_grid_layout(cols, rows, first_id, 5, 4, 8, cell),
         tip_point=None,
         tracked_id=None,
         name="axis-pattern",

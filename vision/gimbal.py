@@ -48,6 +48,10 @@ class AxisModel:
     # periodic error of one horn turn [ticks]: [[c_1, s_1], [c_2, s_2], ...] (see module doc)
     encoder_fourier_ticks: list = field(default_factory=list)
     encoder_fourier_sigma_ticks: list = field(default_factory=list)
+    # eccentricity of the gimbal gear, once per OUTPUT turn, as the same kind of error [ticks]:
+    # [c, s] of cos/sin(2 pi ticks / (4096 gear_ratio)); empty: none
+    gear_fourier_ticks: list = field(default_factory=list)
+    gear_fourier_sigma_ticks: list = field(default_factory=list)
 
     def __post_init__(self) -> None:
         self.omega = np.asarray(self.omega, dtype=float).reshape(3)
@@ -74,6 +78,11 @@ class AxisModel:
         fc = np.asarray(self.encoder_fourier_ticks, dtype=float).reshape(-1, 2)
         self.encoder_fourier_ticks = fc.tolist()
         self.encoder_fourier_sigma_ticks = np.asarray(self.encoder_fourier_sigma_ticks, float).reshape(-1, 2).tolist()
+        for name in ("gear_fourier_ticks", "gear_fourier_sigma_ticks"):
+            v = np.asarray(getattr(self, name), float).ravel()
+            if len(v) not in (0, 2):
+                raise ValueError(f"{name} must be [c, s] or empty, got {getattr(self, name)}")
+            setattr(self, name, v.tolist())
 
     @property
     def _fc(self) -> np.ndarray:
@@ -88,17 +97,27 @@ class AxisModel:
         return screw_axis(self.omega, self.q_m)
 
     def encoder_error_ticks(self, ticks):
-        """Calibrated periodic error ``E`` at Present Position ``ticks`` (0 without a model)."""
+        """Calibrated periodic error ``E`` at Present Position ``ticks`` (0 without a model): the
+        horn's harmonics and the gimbal gear's once-per-output-turn term."""
         p = np.asarray(ticks, dtype=float)
-        if not len(self._fc):
-            return np.zeros_like(p)
+        out = np.zeros_like(p)
         w = (2.0 * np.pi / TICKS_PER_MOTOR_TURN) * p
-        n = np.arange(1, len(self._fc) + 1).reshape((-1,) + (1,) * p.ndim)
-        return np.sum(self._fc[:, 0].reshape(n.shape) * np.cos(n * w) + self._fc[:, 1].reshape(n.shape) * np.sin(n * w), 0)
+        if len(self._fc):
+            n = np.arange(1, len(self._fc) + 1).reshape((-1,) + (1,) * p.ndim)
+            out = out + np.sum(self._fc[:, 0].reshape(n.shape) * np.cos(n * w)
+                               + self._fc[:, 1].reshape(n.shape) * np.sin(n * w), 0)
+        if self.gear_fourier_ticks:
+            c, s_ = self.gear_fourier_ticks
+            out = out + c * np.cos(w / self.gear_ratio) + s_ * np.sin(w / self.gear_ratio)
+        return out
+
+    @property
+    def _has_error(self) -> bool:
+        return bool(len(self._fc) or self.gear_fourier_ticks)
 
     def ticks_to_rad(self, ticks):
         p = np.asarray(ticks, dtype=float)
-        if len(self._fc):
+        if self._has_error:
             p = p - self.encoder_error_ticks(p)
         return self.sign * (p - self.zero_ticks) * self.rad_per_tick
 
@@ -106,7 +125,7 @@ class AxisModel:
         """Inverse of :meth:`ticks_to_rad`, rounded to whole ticks (what a servo accepts)."""
         h = np.asarray(angle_rad, dtype=float) / (self.sign * self.rad_per_tick) + self.zero_ticks
         p = h
-        for _ in range(3 if len(self._fc) else 0):  # p - E(p) = h: fixed point, |E'| << 1
+        for _ in range(3 if self._has_error else 0):  # p - E(p) = h: fixed point, |E'| << 1
             p = h + self.encoder_error_ticks(p)
         return np.rint(p).astype(np.int64)
 
@@ -127,6 +146,8 @@ class AxisModel:
             "gravity_flank": int(self.gravity_flank),
             "encoder_fourier_ticks": [list(map(float, r)) for r in self.encoder_fourier_ticks],
             "encoder_fourier_sigma_ticks": [list(map(float, r)) for r in self.encoder_fourier_sigma_ticks],
+            "gear_fourier_ticks": [float(v) for v in self.gear_fourier_ticks],
+            "gear_fourier_sigma_ticks": [float(v) for v in self.gear_fourier_sigma_ticks],
         }
 
 

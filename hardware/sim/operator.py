@@ -122,6 +122,17 @@ class SimStage:
         for n in self.virtual_rig.scene.names:
             self.virtual_rig.scene.set_present(n, n in names)
 
+    def place_board_around(self, gimbal: str, name: str, board, azimuth_deg: float, elevation_deg: float,
+                           distance_m: float = 2.0) -> None:
+        """Put up a step-2 board ``distance_m`` from a gimbal at (azimuth, elevation) of its base,
+        facing it (hidden until shown); where it ends up is the simulator's, never told to the
+        calibration (each board's pose is an unknown of the step-2 bundle)."""
+        vr = self.virtual_rig
+        if name in vr.scene:
+            vr.scene.remove(name)
+        vr.place_axis_pattern(gimbal, distance_m=distance_m, azimuth_deg=azimuth_deg, elevation_deg=elevation_deg,
+                              name=name, present=False, board=board)
+
     def hold_board_in_front(self, cam: str, board, T_cam_board: np.ndarray, name: str = "calib_board") -> None:
         """Hold a board at a pose relative to the camera (the technician looks at the live view)."""
         T_world_cam = self.virtual_rig.sim_camera_pose(cam)

@@ -333,17 +333,20 @@ class VirtualRig:
         return T
 
     def place_axis_pattern(self, gimbal: str, *, distance_m: float = 2.0, azimuth_deg: float = 0.0,
-                           elevation_deg: float = 0.0, name: str | None = None, present: bool = True) -> np.ndarray:
+                           elevation_deg: float = 0.0, name: str | None = None, present: bool = True,
+                           board=None) -> np.ndarray:
         """Put the large step-2 calibration pattern ``distance_m`` from a gimbal's camera height,
         facing it, at (azimuth, elevation) in the gimbal frame (0, 0 = straight ahead; azimuth
         positive left like a positive pan, elevation positive up). Several patterns around a
-        gimbal: give each a ``name`` (default ``axis_pattern_<gimbal>``). Returns T_world_board."""
+        gimbal: give each a ``name`` (default ``axis_pattern_<gimbal>``) and its ``board`` (default
+        the rig's axis pattern). Returns T_world_board."""
         tg = self.gimbals[gimbal]
+        board = self.boards["axis_pattern"] if board is None else board
         cam_height = float(tg.model.M_gimbal_cam[2, 3])
-        T = pattern_in_front_of(self.boards["axis_pattern"], tg.model.T_world_gimbal, distance_m=distance_m,
+        T = pattern_in_front_of(board, tg.model.T_world_gimbal, distance_m=distance_m,
                                 height_m=cam_height, azimuth_rad=np.deg2rad(azimuth_deg),
                                 elevation_rad=np.deg2rad(elevation_deg))
-        self.scene.add(name or f"axis_pattern_{gimbal}", self.boards["axis_pattern"], T, present=present, px_per_m=2500.0)
+        self.scene.add(name or f"axis_pattern_{gimbal}", board, T, present=present, px_per_m=2500.0)
         return T
 
     def _make_recorder(self, tg: TrueGimbal):
