@@ -344,15 +344,24 @@ def estimate_axes(camera: CameraModel, views: list[PatternView], patterns: list[
         return res
     free, info = choose_free_axes(camera, views, patterns, stamp_offset_ns=stamp_offset_ns)
     eff = [with_effective_ticks(v, free, stamp_offset_ns) for v in views]
+    res = estimate_axes_once(camera, eff, patterns, force_preloaded=(not free[0], not free[1]), **kw)
     fc = None
     if not free[1]:  # a preloaded tilt: its dead band shows where its load changes flank
-        from calibration.balance import tilt_flank_change
+        from calibration import balance
 
         home = (kw.get("zero_ticks") or (None, float(np.median([v.tilt_ticks for v in eff]))))[1]
-        tpd = TICKS_PER_MOTOR_TURN * kw.get("gear_ratio", (3.0, 3.0))[1] / 360.0
-        fc, eff = tilt_flank_change(camera, eff, patterns, home, tpd)
-    res = estimate_axes_once(camera, eff, patterns, force_preloaded=(not free[0], not free[1]),
-                             flank_step=(False, fc is not None), **kw)
+        kw1 = {**kw, "encoder_harmonics": len(res.model.pan.encoder_fourier_ticks)}
+        if not res.model.pan.gear_fourier_ticks:
+            kw1["gear_min_span_deg"] = np.inf
+
+        if kw1.get("initial") is None:  # warm start: the candidates differ only past the change
+            kw1["initial"] = res.model
+
+        def once(vs, flank):
+            return estimate_axes_once(camera, vs, patterns, force_preloaded=(not free[0], True),
+                                      flank_step=(False, flank), **kw1)
+
+        fc, eff, res = balance.search(once, eff, home, res)
     res.views = eff
     res.reading_choice = info
     res.flank_change = fc

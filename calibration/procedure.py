@@ -685,7 +685,7 @@ class CalibrationSession:
         rig = Rig(name=self.rig_name,
                   provenance=f"calibrated {time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())} by stereotrack "
                   f"calibrate {what}; gimbal base: z = pan axis, x = tilt axis at home, origin on the pan axis; "
-                  "home = middle of the step-2 sweeps",
+                  + ("home = the step-2 start pose" if self.wide_step2 else "home = middle of the step-2 sweeps"),
                   cameras={self.cam_names[c]: self.cams[c] for c in range(len(self.cam_names))}, gimbals=gimbals,
                   bus={"port": None, "baudrate": self.baudrate, "protocol": 2.0},
                   T_world_crane=self.T_world_crane, crane_arm=self.crane_arm,

@@ -8,6 +8,10 @@ eccentricity. Truth is read here only (an experiment), never in calibration/.
 
     python -m experiments.step2_diagnosis [--gimbal gimbal0] [--full] [--out F.json]
     python -m experiments.step2_diagnosis --estimate [--gimbal gimbal0] [--single-board]
+    python -m experiments.step2_diagnosis --score-rig calibration/virtual_rig_calibrated.yaml
+
+``--score-rig F.yaml``: score a calibrated rig file against the simulator's truth as ``calibrate
+all --sim`` does today (e.g. an older shipped file, after the scoring changed).
 
 ``--estimate``: step 2 alone on the lock-step clock (the true intrinsics, so that step 1 is not
 mixed in), its axis lines and periodic error scored against the truth as ``calibrate all --sim``
@@ -133,6 +137,20 @@ def score_step2(gimbal: str = "gimbal0", settings=None, span_deg=(25.0, 20.0), p
     return out
 
 
+def score_rig_file(path) -> dict:
+    """The ``--sim`` scores of a rig file against the shipped virtual rig's truth (same seeds: the
+    same imperfections as the calibration run saw)."""
+    from calibration.procedure import score_against_truth
+    from calibration.scoring import error_model_errors
+    from experiments.virtual_calibration import truth_with_error_models
+    from hardware.rig import Rig
+    from hardware.sim.virtual_rig import VirtualRig
+
+    rig = Rig.load(path)
+    truth, imperf = truth_with_error_models(VirtualRig.from_yaml())
+    return {**score_against_truth(rig, truth), **error_model_errors(rig, truth, imperf)}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--gimbal", default="gimbal0")
@@ -142,7 +160,11 @@ def main() -> None:
     ap.add_argument("--estimate", action="store_true", help="step 2 alone, its estimate scored against the truth")
     ap.add_argument("--single-board", action="store_true", help="with --estimate: the one board straight ahead")
     ap.add_argument("--rig-yaml", help="with --estimate: another virtual rig (e.g. one imperfection switched off)")
+    ap.add_argument("--score-rig", metavar="F.yaml", help="score this rig file against the truth and stop")
     a = ap.parse_args()
+    if a.score_rig:
+        print(json.dumps(score_rig_file(a.score_rig), indent=1, default=float))
+        return
     if a.estimate:
         from calibration.procedure import ProcedureSettings
 

@@ -1,44 +1,32 @@
-"""The dead band of a gravity-loaded tilt from the step where its load changes flank (synthetic
-rotations), and the capture's read timing on simulated time."""
+"""The flank-change search of a gravity-loaded tilt (its candidates and the flank of each view;
+the search itself on synthetic views: test_wide_step2.py), and the capture's read timing on
+simulated time."""
 
 import numpy as np
 
-from calibration.balance import find_flank_change
+from calibration.axes import PatternView
+from calibration.balance import candidates, remap
 from calibration.capture import Capturer
 
-TPD = 4096 * 3 / 360.0  # ticks per degree at the axis (3:1)
+
+def _view(tilt_ticks: float, board: str, approach=(1, 1)):
+    return PatternView(0.0, tilt_ticks, np.zeros(0, int), np.zeros((0, 4, 2)), "tilt", board, approach)
 
 
-def _sweep(step_deg: float, change_deg: float | None, rng, noise_deg=0.003):
-    """Rotations of a tilt sweep -48..+70 deg seen on three boards (unknown constant each), with
-    the periodic error of the horn and a flank step past ``change_deg``."""
-    deg = np.repeat(np.linspace(-48, 70, 31), 2)
-    x = 1200 + deg * TPD
-    boards = np.where(deg < -18, "low", np.where(deg < 45, "mid", "high"))
-    const = {"low": 0.3, "mid": -0.1, "high": 0.7}
-    w = 2 * np.pi * x / 4096
-    ang = np.radians(deg + 0.03 * np.sin(w + 0.4) + 0.01 * np.cos(2 * w)) + np.array([np.radians(const[b]) for b in boards])
-    if change_deg is not None:
-        ang -= np.radians(step_deg) * (deg > change_deg)
-    return ang + np.radians(rng.normal(0, noise_deg, len(ang))), x, boards
+def test_flank_change_candidates_need_a_board_on_both_sides():
+    # board "a" sees 0..30, board "b" 40..70: between them no board sees both sides
+    vs = [_view(t, "a") for t in (0, 10, 20, 30)] + [_view(t, "b") for t in (40, 50, 60, 70)]
+    assert candidates(vs) == [15.0, 55.0]  # two views of one board on each side at least
+    vs += [_view(40, "a"), _view(50, "a")]  # "a" seen further up: 25 and 35 are now seen from both sides
+    assert candidates(vs) == [15.0, 25.0, 35.0, 55.0]
+    assert candidates(vs, ["b"]) == [55.0]
 
 
-def test_flank_change_gives_the_dead_band_and_its_place():
-    rng = np.random.default_rng(3)
-    ang, x, boards = _sweep(0.15, 52.0, rng)
-    fc = find_flank_change(ang, x, boards, home_ticks=1200.0, ticks_per_deg=TPD)
-    assert fc is not None
-    assert fc.home_below
-    assert abs((fc.ticks - 1200) / TPD - 52.0) < 4.0  # between the stops around it
-    assert abs(abs(np.degrees(fc.step_rad)) - 0.15) < 0.01  # the target for every backlash
-    assert abs(abs(np.degrees(fc.step_rad)) - 0.15) < 4 * np.degrees(fc.sigma_rad)
-    assert fc.rms_rad < 0.5 * fc.rms_without_rad
-
-
-def test_no_flank_change_when_the_sweep_stays_on_one_side():
-    rng = np.random.default_rng(5)
-    ang, x, boards = _sweep(0.0, None, rng)
-    assert find_flank_change(ang, x, boards, home_ticks=1200.0, ticks_per_deg=TPD) is None
+def test_remap_puts_home_side_on_flank_0_and_the_far_side_on_2():
+    vs = [_view(t, "a", (1, d)) for t in (0, 10, 20, 30) for d in (1, -1)]
+    out = remap(vs, 15.0, home_below=True)
+    assert [v.approach for v in out] == [(1, 0)] * 4 + [(1, 2)] * 4
+    assert [v.approach for v in remap(vs, 15.0, home_below=False)] == [(1, 2)] * 4 + [(1, 0)] * 4
 
 
 class _Clock:
