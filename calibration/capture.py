@@ -427,7 +427,8 @@ def tip_observation(cap: Capturer, gios: list[GimbalIO], models, aim_point_world
 
 
 def capture_crane_rotation(cap: Capturer, gios, models, cams, stage, joint_values_rad, *, which: str,
-                           tracked_id: int, first_guess_world, backlash_rad=None) -> tuple[list[StereoTipObservation], np.ndarray]:
+                           tracked_id: int, first_guess_world, backlash_rad=None,
+                           tilt_flank=None) -> tuple[list[StereoTipObservation], np.ndarray]:
     """Stop-and-go capture of the tip marker over crane joint values; returns observations + points.
 
     The corners of the tracked marker are triangulated one by one and averaged: the 3D centroid
@@ -444,7 +445,7 @@ def capture_crane_rotation(cap: Capturer, gios, models, cams, stage, joint_value
             continue
         tk = [(ticks[g.pan_id], ticks[g.tilt_id]) for g in gios]
         o4 = [StereoTipObservation(corners[0][k], corners[1][k], tk[0], tk[1]) for k in range(4)]
-        X, _ = triangulate_tip(cams, models, o4, backlash_rad=backlash_rad, approach=1)
+        X, _ = triangulate_tip(cams, models, o4, backlash_rad=backlash_rad, approach=1, tilt_flank=tilt_flank)
         if not np.all(np.isfinite(X)):
             continue
         c = X.mean(0)

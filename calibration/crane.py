@@ -55,11 +55,13 @@ class CraneResult:
 
 def triangulate_tip(cams: list[CameraModel], gimbals: list[GimbalModel],
                     obs: list[StereoTipObservation], *, backlash_rad=None,
-                    approach: int = 0) -> tuple[np.ndarray, np.ndarray]:
+                    approach: int = 0, tilt_flank=None) -> tuple[np.ndarray, np.ndarray]:
     """World points (N, 3) and ray-miss RMS (N,) [m] of stereo tip observations (midpoint).
 
     ``backlash_rad`` (per gimbal, (pan, tilt)) with ``approach`` (+1/-1: every stop approached
     from that side) corrects the encoder angles as the bundle does: θ − approach · b / 2.
+    ``tilt_flank`` (per gimbal, None or a :class:`calibration.balance.FlankChange`): a preloaded
+    tilt past its flank change is one dead band off its reading's angle (θ − step).
     """
     if not obs:
         return np.zeros((0, 3)), np.zeros(0)
@@ -71,6 +73,9 @@ def triangulate_tip(cams: list[CameraModel], gimbals: list[GimbalModel],
         if backlash_rad is not None and approach:
             th_p = th_p - approach * backlash_rad[c][0] / 2
             th_t = th_t - approach * backlash_rad[c][1] / 2
+        fc = None if tilt_flank is None else tilt_flank[c]
+        if fc is not None:
+            th_t = th_t - np.where((tk[:, 1] > fc.ticks) == fc.home_below, fc.step_rad, 0.0)
         T = g.T_world_cam(th_p, th_t)
         rays = cam.unproject(uv)
         dirs.append(np.einsum("nij,nj->ni", T[:, :3, :3], rays))

@@ -603,7 +603,8 @@ class CalibrationSession:
                 self.stage.crane_to("slew", 0.0)
                 o, pts = capture_crane_rotation(self.cap, self.gios, self.models, self.cams, self.stage,
                                                 np.radians(seg), which="slew", tracked_id=tb.tracked_id,
-                                                first_guess_world=guess, backlash_rad=self.backlash)
+                                                first_guess_world=guess, backlash_rad=self.backlash,
+                                                tilt_flank=self.tilt_flanks)
                 so += o
                 sp_all.append(pts)
             self.stage.crane_to("slew", 0.0)
@@ -612,7 +613,8 @@ class CalibrationSession:
                 self.stage.crane_to("boom", np.radians(77.0))
                 o, pts = capture_crane_rotation(self.cap, self.gios, self.models, self.cams, self.stage,
                                                 np.radians(seg), which="boom", tracked_id=tb.tracked_id,
-                                                first_guess_world=guess, backlash_rad=self.backlash)
+                                                first_guess_world=guess, backlash_rad=self.backlash,
+                                                tilt_flank=self.tilt_flanks)
                 lo += o
                 lp_all.append(pts)
             sp, lp = np.vstack(sp_all), np.vstack(lp_all)
@@ -624,6 +626,20 @@ class CalibrationSession:
                      f"{self.crane.slew_circle.rms_m * 1e3:.2f} / {self.crane.lift_circle.rms_m * 1e3:.2f} mm, "
                      f"axes angle {self.crane.axes_angle_deg:.3f} deg")
         self._timed("crane", run)
+
+    @property
+    def tilt_flanks(self) -> list:
+        """Per gimbal the preloaded tilt's flank change of step 2 (None: not seen), with the
+        refined dead band when the joint refinement ran."""
+        import dataclasses
+
+        out = []
+        for c in range(len(self.gios)):
+            fc = self.axes[c].flank_change if c < len(self.axes) else None
+            if fc is not None and self.ref is not None:
+                fc = dataclasses.replace(fc, step_rad=float(self.ref.backlash_rad[c][1]))
+            out.append(fc)
+        return out
 
     @property
     def backlash(self) -> list[np.ndarray]:

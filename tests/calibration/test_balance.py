@@ -60,3 +60,31 @@ def test_a_read_on_simulated_time_holds_its_positions_at_its_middle():
     cap = Capturer(bus, timebase=clk, poll_cost_s=1e-3)
     cap._poll([1, 2])
     assert cap._hist[0][-1] == bus.read_at[-1]  # the time kept for the reading is when it was latched
+
+
+def test_step4_triangulation_applies_the_tilt_dead_band_past_the_flank_change():
+    import calib_synth as cs
+
+    from calibration.balance import FlankChange
+    from calibration.crane import StereoTipObservation, triangulate_tip
+
+    cam = cs.camera()
+    gims = [cs.gimbal_in_world([-1.5, -5.0, 1.2], 15.0), cs.gimbal_in_world([1.5, -5.0, 1.2], -15.0)]
+    X = np.array([0.3, 1.0, 4.0])  # high up: both cameras tilted well past home
+    step = np.radians(0.15)
+    obs_ticks, uv = [], []
+    for g in gims:
+        p, t = cs.aim_ticks(g, X)
+        th_p, th_t = g.angles_from_ticks(p, t)
+        T = g.T_world_cam(th_p, th_t - step)  # past the change: one dead band off the reading's angle
+        pc = np.linalg.inv(T) @ np.append(X, 1.0)
+        obs_ticks.append((p, t))
+        uv.append(cam.project(pc[None, :3])[0])
+    o = [StereoTipObservation(uv[0], uv[1], obs_ticks[0], obs_ticks[1])]
+    # the change below the readings, home below it: these views are past
+    fcs = [FlankChange(g.tilt.zero_ticks + 200 * g.tilt.sign, bool(g.tilt.sign > 0), step, 1e-5, 0.0, 1.0) for g in gims]
+    assert all((t > fc.ticks) == fc.home_below for (_, t), fc in zip(obs_ticks, fcs, strict=True))
+    with_flank, _ = triangulate_tip([cam, cam], gims, o, tilt_flank=fcs)
+    without, _ = triangulate_tip([cam, cam], gims, o)
+    assert np.linalg.norm(with_flank[0] - X) < 1e-6
+    assert np.linalg.norm(without[0] - X) > 5e-3  # 0.15 deg at ~9 m: ~2 cm
