@@ -116,3 +116,18 @@ def test_a_loaded_tilt_shows_its_dead_band_past_its_balance_angle(fitted):
     assert abs(np.degrees(truth.tilt.ticks_to_rad(fc.ticks)) - BALANCE_DEG) < 4.0
     assert abs(abs(np.degrees(res.approach_offset_rad[1])) - DEAD_BAND_DEG) < 0.01
     assert 0 < res.backlash_sigma_rad[1] < np.radians(0.005)
+
+
+@pytest.mark.slow
+def test_step2_on_the_virtual_rig_with_boards_around_the_gimbal():
+    """Rendered step 2 of gimbal1 on the lock-step clock (true intrinsics), scored against the
+    truth: ``python -m experiments.step2_diagnosis --estimate --gimbal gimbal1`` (2-4 min)."""
+    from experiments.step2_diagnosis import score_step2
+
+    r = score_step2("gimbal1")
+    assert r["plan"]["range_deg"]["pan"][0] <= -79 and r["plan"]["range_deg"]["pan"][1] >= 79
+    assert r["pan_direction_deg"] < 0.02 and r["tilt_direction_deg"] < 0.02, r
+    assert r["pan_point_mm"] < 0.5 and r["tilt_point_mm"] < 0.5, r
+    assert r["pan_encoder_residual_deg"] < 0.005 and r["tilt_encoder_residual_deg"] < 0.005, r
+    fc = r["tilt_flank_change"]
+    assert fc is not None and abs(fc["dead_band_deg"] - fc["true_dead_band_deg"]) < 0.01, fc
