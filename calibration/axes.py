@@ -336,7 +336,9 @@ def estimate_axes(camera: CameraModel, views: list[PatternView], patterns: list[
     Views with an encoder history (:class:`calibration.tick_history.TickHistory`) are first
     sorted into free and preloaded axes (:func:`choose_free_axes`); each axis's angles then come
     from the readings that hold for it (the stamp minus ``stamp_offset_ns`` is the exposure),
-    and a preloaded axis has no play at rest.
+    and a preloaded axis has no play at rest. A preloaded tilt whose sweep crosses its balance
+    angle gets its dead band from the flank change (:mod:`calibration.balance`; ``flank_change``,
+    ``approach_offset_rad[1]``).
     """
     if not any(getattr(v, "history", None) is not None for v in views):
         res = estimate_axes_once(camera, views, patterns, **kw)
@@ -353,7 +355,6 @@ def estimate_axes(camera: CameraModel, views: list[PatternView], patterns: list[
         kw1 = {**kw, "encoder_harmonics": len(res.model.pan.encoder_fourier_ticks)}
         if not res.model.pan.gear_fourier_ticks:
             kw1["gear_min_span_deg"] = np.inf
-
         if kw1.get("initial") is None:  # warm start: the candidates differ only past the change
             kw1["initial"] = res.model
 
