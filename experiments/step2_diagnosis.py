@@ -129,7 +129,7 @@ def score_step2(gimbal: str = "gimbal0", settings=None, span_deg=(25.0, 20.0), p
         "at_tilt_deg": float(np.degrees(a.model.tilt.ticks_to_rad(fc.ticks))), "dead_band_deg": float(np.degrees(abs(
             a.approach_offset_rad[1]))), "sigma_deg": float(np.degrees(a.backlash_sigma_rad[1])),
         "true_dead_band_deg": float(np.degrees(imperf["servos"][str(g.tilt_id)]["backlash_rad"])),
-        "scatter_with_without_deg": [float(np.degrees(fc.rms_rad)), float(np.degrees(fc.rms_without_rad))]}
+        "bundle_cost_with_without_px2": [fc.cost, fc.cost_without]}
     # the pan axis in the camera frame at home-tilt readings -20, 0, +20 deg (where the error is)
     out["pan_direction_deg_at_tilt"] = {f"{y:+.0f}": axis_errors(a.model, tm, np.array([[tm.pan.zero_ticks, tm.tilt.zero_ticks
                                                                                          + y * kt]]))["pan_direction_deg"]
