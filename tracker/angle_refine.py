@@ -17,10 +17,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from scipy.optimize import least_squares
 
-from vision.transforms import exp_so3, invert_T, make_T
+from vision.gimbal import rotation_about
+from vision.transforms import exp_so3, invert_T, make_T, skew
 
 
 @dataclass
@@ -46,7 +48,8 @@ def angle_prior_sigma_rad(axis, *, unmodelled_rad: float = np.radians(0.03)) -> 
 
 def refine_pair_angles(cameras: dict, gimbals: dict, angles_rad: dict, board_points: dict,
                        T_world_board0: np.ndarray, *, sigma_rad: dict, sigma_px: float = 0.3,
-                       f_scale: float = 3.0, max_nfev: int = 30, shift_m: dict | None = None) -> RefinedAngles:
+                       f_scale: float = 3.0, shift_m: dict | None = None, solver: str = "gauss-newton",
+                       max_iter: int = 4, max_nfev: int = 30) -> RefinedAngles:
     """MAP correction of both gimbals' angles (module docstring).
 
     cameras / gimbals : {camera: CameraModel} / {camera: GimbalModel} (world base poses).
@@ -57,11 +60,117 @@ def refine_pair_angles(cameras: dict, gimbals: dict, angles_rad: dict, board_poi
     shift_m : {camera: (3,)} added to each camera centre (the motion compensation of
         :func:`tracker.measure.motion_compensated`: one board pose at the pair time although the
         cameras exposed a few ms apart while the board moved); None: no shift.
+    solver : "gauss-newton" (the live one: analytic Jacobian, iteratively reweighted
+        Gauss-Newton, ``max_iter`` steps from the encoder angles) or "scipy" (SciPy's
+        ``least_squares`` with a numerical Jacobian, ``max_nfev`` evaluations: the reference the
+        fast one is benchmarked and tested against; ~100x slower).
     """
     cams = list(angles_rad)
     th0 = np.array([angles_rad[c] for c in cams], float).reshape(-1)
     sig = np.array([sigma_rad[c] for c in cams], float).reshape(-1)
-    R0, t0 = T_world_board0[:3, :3], T_world_board0[:3, 3]
+    shift = {c: np.zeros(3) if shift_m is None or c not in shift_m else np.asarray(shift_m[c], float) for c in cams}
+    if solver == "gauss-newton":
+        x, T_wb, r_img, J = _gauss_newton(cameras, gimbals, cams, th0, sig, board_points, T_world_board0, shift,
+                                          sigma_px=sigma_px, f_scale=f_scale, max_iter=max_iter)
+    elif solver == "scipy":
+        x, T_wb, r_img, J = _scipy_fit(cameras, gimbals, cams, th0, sig, board_points, T_world_board0, shift,
+                                       sigma_px=sigma_px, f_scale=f_scale, max_nfev=max_nfev)
+    else:
+        raise ValueError(f"solver must be 'gauss-newton' or 'scipy', got {solver!r}")
+    try:
+        cov = np.linalg.inv(J.T @ J)
+    except np.linalg.LinAlgError:
+        cov = np.linalg.pinv(J.T @ J)
+    sd = np.sqrt(np.maximum(np.diag(cov)[:4], 0.0))
+    n_pts = sum(len(board_points[c][0]) for c in cams)
+    ang = th0 + x[:4]
+    return RefinedAngles(
+        angles_rad={c: (float(ang[2 * k]), float(ang[2 * k + 1])) for k, c in enumerate(cams)},
+        sigma_rad={c: (float(sd[2 * k]), float(sd[2 * k + 1])) for k, c in enumerate(cams)},
+        delta_rad={c: (float(x[2 * k]), float(x[2 * k + 1])) for k, c in enumerate(cams)},
+        T_world_board=T_wb, rms_px=float(np.sqrt(np.mean(r_img**2) * 2)), n_points=n_pts)
+
+
+def _camera_pose(gimbal, pan_rad: float, tilt_rad: float, shift: np.ndarray):
+    """The (shifted) camera pose and both axes in the world: (T_world_cam, ω (2, 3), q (2, 3)),
+    the tilt axis carried by the pan rotation (the product of exponentials' space Jacobian)."""
+    T_wc = gimbal.T_world_cam(pan_rad, tilt_rad).copy()
+    T_wc[:3, 3] += shift
+    R_wg, t_wg = gimbal.T_world_gimbal[:3, :3], gimbal.T_world_gimbal[:3, 3]
+    pan, tilt = gimbal.pan, gimbal.tilt
+    R1 = rotation_about(pan.omega, pan_rad)
+    om = np.stack([R_wg @ pan.omega, R_wg @ R1 @ tilt.omega])
+    q = np.stack([R_wg @ pan.q_m + t_wg, R_wg @ (R1 @ (tilt.q_m - pan.q_m) + pan.q_m) + t_wg]) + shift
+    return T_wc, om, q
+
+
+def pair_residuals_and_jacobian(cameras: dict, gimbals: dict, cams: list, th: np.ndarray, board_points: dict,
+                                T_world_board: np.ndarray, shift: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Image residuals [px] (2 N,) of every board corner in every camera at the angles ``th``
+    (pan, tilt per camera, in ``cams`` order) and the board pose, and their analytic Jacobian
+    (2 N, 4 + 6) with respect to the four angles and the board's left increment (rotation
+    vector, then translation, world frame). The projection's Jacobian is OpenCV's
+    (``projectPoints`` of the camera-frame points: its derivative by ``tvec``); the gimbal's is the
+    screw axes' (a point moves by ω × (p - q) per radian about an axis through q)."""
+    R_b, t_b = T_world_board[:3, :3], T_world_board[:3, 3]
+    res, jac = [], []
+    for k, c in enumerate(cams):
+        P, uv = board_points[c]
+        cam = cameras[c]
+        T_wc, om, q = _camera_pose(gimbals[c], th[2 * k], th[2 * k + 1], shift[c])
+        R_cw = T_wc[:3, :3].T
+        a = P @ R_b.T  # board points rotated into the world, before the translation
+        p_w = a + t_b
+        p_c = (p_w - T_wc[:3, 3]) @ R_cw.T
+        proj, J_cv = cv2.projectPoints(p_c.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), cam.K, cam.dist)
+        n = len(P)
+        G = J_cv[:, 3:6].reshape(n, 2, 3) @ R_cw  # d uv / d p_world
+        Jc = np.zeros((n, 2, 10))
+        for j in range(2):  # this camera's pan and tilt: the camera turns, the points turn back
+            v = (p_w - q[j]) @ skew(om[j]).T  # ω × (p - q)
+            Jc[:, :, 2 * k + j] = -np.einsum("nij,nj->ni", G, v)
+        # board increment: d p_w = w × a + dt, so d uv_i / dw = a × g_i for each row g_i of G
+        g0, g1, g2 = G[..., 0], G[..., 1], G[..., 2]
+        ax, ay, az = a[:, 0:1], a[:, 1:2], a[:, 2:3]
+        Jc[:, :, 4], Jc[:, :, 5], Jc[:, :, 6] = ay * g2 - az * g1, az * g0 - ax * g2, ax * g1 - ay * g0
+        Jc[:, :, 7:10] = G
+        e = proj.reshape(-1, 2) - uv
+        e[p_c[:, 2] <= 0] = np.nan  # behind the camera: no residual (weight 0)
+        res.append(e.ravel())
+        jac.append(Jc.reshape(2 * n, 10))
+    return np.concatenate(res), np.vstack(jac)
+
+
+def _gauss_newton(cameras, gimbals, cams, th0, sig, board_points, T_wb0, shift, *, sigma_px, f_scale, max_iter):
+    """Iteratively reweighted Gauss-Newton on the MAP problem (the soft-L1 loss of the image
+    residuals as IRLS weights, as SciPy's; the angle prior Gaussian). Returns (x, T_world_board,
+    image residuals [px], the weighted Jacobian whose J^T J is the information at the solution)."""
+    prior = np.c_[np.diag(1.0 / sig), np.zeros((4, 6))]
+
+    def system(x, T_wb):
+        r, J = pair_residuals_and_jacobian(cameras, gimbals, cams, th0 + x, board_points, T_wb, shift)
+        z = np.nan_to_num(r / sigma_px, nan=0.0)
+        w = np.where(np.isfinite(r), (1.0 + (z / f_scale) ** 2) ** -0.25, 0.0)  # sqrt of soft-L1's rho'
+        return r, np.vstack([J * (w / sigma_px)[:, None], prior]), np.r_[z * w, x / sig]
+
+    x = np.zeros(4)
+    T_wb = np.array(T_wb0, float)
+    for _ in range(max_iter):
+        _r, Jw, rw = system(x, T_wb)
+        scale = 1.0 / np.linalg.norm(Jw, axis=0)  # columns in rad, rad and m: equilibrate the normal equations
+        Js = Jw * scale
+        step = np.linalg.solve(Js.T @ Js, -(Js.T @ rw)) * scale
+        x = x + step[:4]
+        T_wb = make_T(exp_so3(step[4:7]) @ T_wb[:3, :3], T_wb[:3, 3] + step[7:10])
+        if np.all(np.abs(step[:4]) < 1e-3 * sig) and np.linalg.norm(step[4:]) < 1e-7:
+            break
+    r, Jw, _rw = system(x, T_wb)
+    return x, T_wb, r, Jw
+
+
+def _scipy_fit(cameras, gimbals, cams, th0, sig, board_points, T_wb0, shift, *, sigma_px, f_scale, max_nfev):
+    """The reference solver: SciPy's robust least squares, numerical Jacobian."""
+    R0, t0 = T_wb0[:3, :3], T_wb0[:3, 3]
 
     def board(x):
         return make_T(exp_so3(x[4:7]) @ R0, t0 + x[7:10])
@@ -70,35 +179,18 @@ def refine_pair_angles(cameras: dict, gimbals: dict, angles_rad: dict, board_poi
         T_wb = board(x)
         out = []
         for k, c in enumerate(cams):
-            th = th0[2 * k: 2 * k + 2] + x[2 * k: 2 * k + 2]
-            T_wc = gimbals[c].T_world_cam(th[0], th[1])
-            if shift_m is not None and c in shift_m:
-                T_wc = T_wc.copy()
-                T_wc[:3, 3] += shift_m[c]
+            T_wc = gimbals[c].T_world_cam(th0[2 * k] + x[2 * k], th0[2 * k + 1] + x[2 * k + 1]).copy()
+            T_wc[:3, 3] += shift[c]
             T_cb = invert_T(T_wc) @ T_wb
             P, uv = board_points[c]
-            p = P @ T_cb[:3, :3].T + T_cb[:3, 3]
-            out.append(((cameras[c].project(p) - uv) / sigma_px).ravel())
+            out.append(((cameras[c].project(P @ T_cb[:3, :3].T + T_cb[:3, 3]) - uv) / sigma_px).ravel())
         out.append(x[:4] / sig)
-        r = np.concatenate(out)
-        return np.nan_to_num(r, nan=1e3)
+        return np.nan_to_num(np.concatenate(out), nan=1e3)
 
-    x0 = np.zeros(10)
-    res = least_squares(resid, x0, loss="soft_l1", f_scale=f_scale, max_nfev=max_nfev, x_scale=np.r_[sig, [1e-3] * 3, [1e-3] * 3])
-    J = res.jac
-    try:
-        cov = np.linalg.inv(J.T @ J)
-    except np.linalg.LinAlgError:
-        cov = np.linalg.pinv(J.T @ J)
-    sd = np.sqrt(np.maximum(np.diag(cov)[:4], 0.0))
-    n_pts = sum(len(board_points[c][0]) for c in cams)
-    r_img = res.fun[: 2 * n_pts] * sigma_px
-    ang = th0 + res.x[:4]
-    return RefinedAngles(
-        angles_rad={c: (float(ang[2 * k]), float(ang[2 * k + 1])) for k, c in enumerate(cams)},
-        sigma_rad={c: (float(sd[2 * k]), float(sd[2 * k + 1])) for k, c in enumerate(cams)},
-        delta_rad={c: (float(res.x[2 * k]), float(res.x[2 * k + 1])) for k, c in enumerate(cams)},
-        T_world_board=board(res.x), rms_px=float(np.sqrt(np.mean(r_img**2) * 2)), n_points=n_pts)
+    res = least_squares(resid, np.zeros(10), loss="soft_l1", f_scale=f_scale, max_nfev=max_nfev,
+                        x_scale=np.r_[sig, [1e-3] * 3, [1e-3] * 3])
+    n2 = len(res.fun) - 4
+    return res.x[:4], board(res.x), res.fun[:n2] * sigma_px, res.jac
 
 
 def refine_measurement(pair_markers: dict, angles_rad: dict, cameras: dict, gimbals: dict, board,

@@ -9,7 +9,11 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "calibration"))
 import calib_synth as cs  # noqa: E402
 
-from tracker.angle_refine import angle_prior_sigma_rad, refine_pair_angles  # noqa: E402
+from tracker.angle_refine import (  # noqa: E402
+    angle_prior_sigma_rad,
+    pair_residuals_and_jacobian,
+    refine_pair_angles,
+)
 from vision.transforms import exp_so3, invert_T, make_T  # noqa: E402
 
 
@@ -44,8 +48,9 @@ def _scene(seed):
     return {c: cam for c in g}, g, true_th, enc_th, pts, T_wb
 
 
+@pytest.mark.parametrize("solver", ["gauss-newton", "scipy"])
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_refinement_recovers_the_relative_pose_of_the_two_cameras(seed):
+def test_refinement_recovers_the_relative_pose_of_the_two_cameras(seed, solver):
     """One rigid board fixes the two cameras' relative pose: the differential angle errors go
     (pan and tilt of one camera against the other); a common tilt of both cameras about their
     parallel tilt axes is a rigid motion of the whole scene, which no image shows: it stays
@@ -53,7 +58,7 @@ def test_refinement_recovers_the_relative_pose_of_the_two_cameras(seed):
     cams, g, true_th, enc_th, pts, T_wb = _scene(seed)
     sig = {c: (np.radians(0.06), np.radians(0.06)) for c in g}
     start = make_T(exp_so3([0.002, -0.001, 0.0]) @ T_wb[:3, :3], T_wb[:3, 3] + [0.003, -0.002, 0.004])
-    r = refine_pair_angles(cams, g, enc_th, pts, start, sigma_rad=sig)
+    r = refine_pair_angles(cams, g, enc_th, pts, start, sigma_rad=sig, solver=solver)
 
     def differential(th):
         e = {c: np.subtract(th[c], true_th[c]) for c in g}
@@ -78,7 +83,8 @@ def test_prior_sigma_from_the_rig_file_models():
     assert angle_prior_sigma_rad(m.pan) > base > np.radians(0.03)
 
 
-def test_refinement_with_a_moving_board_needs_the_motion_compensated_centres():
+@pytest.mark.parametrize("solver", ["gauss-newton", "scipy"])
+def test_refinement_with_a_moving_board_needs_the_motion_compensated_centres(solver):
     """The cameras exposed 12 ms apart while the board moved 0.4 m/s sideways: one board pose at
     the pair time fits both views only with each camera centre shifted by -v (t_c - t_pair)
     (as the triangulation's motion compensation); without, the angles absorb the motion."""
@@ -97,7 +103,47 @@ def test_refinement_with_a_moving_board_needs_the_motion_compensated_centres():
         e = {c: np.subtract(r.angles_rad[c], true_th[c]) for c in g}
         return float(np.linalg.norm(np.degrees(e["cam0"] - e["cam1"])))
 
-    with_shift = refine_pair_angles(cams, g, true_th, pts, T_wb, sigma_rad=sig, shift_m=shift)
-    without = refine_pair_angles(cams, g, true_th, pts, T_wb, sigma_rad=sig)
+    with_shift = refine_pair_angles(cams, g, true_th, pts, T_wb, sigma_rad=sig, shift_m=shift, solver=solver)
+    without = refine_pair_angles(cams, g, true_th, pts, T_wb, sigma_rad=sig, solver=solver)
     assert err_deg(with_shift) < 0.01 and with_shift.rms_px < 0.3  # measured 0.004 deg
     assert err_deg(without) > 4 * err_deg(with_shift)  # measured 0.042 deg: the motion went into the angles
+
+
+def test_analytic_jacobian_matches_central_differences():
+    """The live solver's Jacobian (OpenCV's projection derivative through the gimbal's screw axes
+    and the board's left increment) against central differences of its own residuals, with a
+    full 12-coefficient lens and shifted (motion-compensated) camera centres."""
+    cams, g, _true, enc_th, pts, T_wb = _scene(4)
+    for cam in cams.values():
+        cam.dist = np.array([-0.08, 0.03, 4e-4, -6e-4, 0.01, 1e-3, 2e-3, 3e-3, 1e-3, -1e-3, 5e-4, 2e-4])
+    order = list(g)
+    th = np.array([enc_th[c] for c in order]).ravel()
+    shift = {"cam0": np.array([0.003, -0.001, 0.002]), "cam1": np.array([-0.002, 0.0, 0.001])}
+
+    def resid(d):
+        T = make_T(exp_so3(d[4:7]) @ T_wb[:3, :3], T_wb[:3, 3] + d[7:10])
+        return pair_residuals_and_jacobian(cams, g, order, th + d[:4], pts, T, shift)[0]
+
+    r, J = pair_residuals_and_jacobian(cams, g, order, th, pts, T_wb, shift)
+    assert J.shape == (len(r), 10) and np.all(np.isfinite(r))
+    h = 1e-6
+    J_num = np.column_stack([(resid(h * e) - resid(-h * e)) / (2 * h) for e in np.eye(10)])
+    assert np.all(np.abs(J_num).max(axis=0) > 1.0)  # every unknown moves the image
+    assert np.abs(J - J_num).max() < 1e-5 * np.abs(J_num).max(), np.abs(J - J_num).max()
+
+
+def test_live_solver_agrees_with_the_scipy_reference():
+    """Both solvers minimise the same MAP problem: the same angles to a small fraction of the
+    posterior sigma, the same residual and sigmas (the reference's soft-L1 loss also bends the
+    prior terms; the live one keeps the prior Gaussian: the two optima differ by that little)."""
+    cams, g, _true, enc_th, pts, T_wb = _scene(1)
+    sig = {c: (np.radians(0.06), np.radians(0.06)) for c in g}
+    fast = refine_pair_angles(cams, g, enc_th, pts, T_wb, sigma_rad=sig)
+    ref = refine_pair_angles(cams, g, enc_th, pts, T_wb, sigma_rad=sig, solver="scipy", max_nfev=200)
+    for c in g:
+        d = np.subtract(fast.angles_rad[c], ref.angles_rad[c])
+        assert np.all(np.abs(d) < 0.3 * np.asarray(fast.sigma_rad[c])), (c, np.degrees(d))
+        assert np.allclose(fast.sigma_rad[c], ref.sigma_rad[c], rtol=0.1)
+    assert abs(fast.rms_px - ref.rms_px) < 0.01
+    with pytest.raises(ValueError, match="solver"):
+        refine_pair_angles(cams, g, enc_th, pts, T_wb, sigma_rad=sig, solver="newton")
