@@ -97,6 +97,8 @@ MODELS: dict[str, dict[str, object]] = {
     "lens": {"measure.lens_model": False},
     # the poses shifted by the filter's velocity so both exposures are simultaneous
     "motion_compensation": {"measure.motion_compensation": False},
+    # the per-frame refinement of the four axis angles from the board in both views
+    "angle_refine": {"measure.refine_angles": False},
 }
 
 

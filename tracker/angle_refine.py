@@ -22,7 +22,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from vision.gimbal import rotation_about
-from vision.transforms import exp_so3, invert_T, make_T, skew
+from vision.transforms import exp_so3, invert_T, make_T
 
 
 @dataclass
@@ -49,7 +49,7 @@ def angle_prior_sigma_rad(axis, *, unmodelled_rad: float = np.radians(0.03)) -> 
 def refine_pair_angles(cameras: dict, gimbals: dict, angles_rad: dict, board_points: dict,
                        T_world_board0: np.ndarray, *, sigma_rad: dict, sigma_px: float = 0.3,
                        f_scale: float = 3.0, shift_m: dict | None = None, solver: str = "gauss-newton",
-                       max_iter: int = 4, max_nfev: int = 30) -> RefinedAngles:
+                       max_iter: int = 3, max_nfev: int = 30) -> RefinedAngles:
     """MAP correction of both gimbals' angles (module docstring).
 
     cameras / gimbals : {camera: CameraModel} / {camera: GimbalModel} (world base poses).
@@ -94,7 +94,7 @@ def refine_pair_angles(cameras: dict, gimbals: dict, angles_rad: dict, board_poi
 def _camera_pose(gimbal, pan_rad: float, tilt_rad: float, shift: np.ndarray):
     """The (shifted) camera pose and both axes in the world: (T_world_cam, ω (2, 3), q (2, 3)),
     the tilt axis carried by the pan rotation (the product of exponentials' space Jacobian)."""
-    T_wc = gimbal.T_world_cam(pan_rad, tilt_rad).copy()
+    T_wc = gimbal.T_world_cam(pan_rad, tilt_rad)
     T_wc[:3, 3] += shift
     R_wg, t_wg = gimbal.T_world_gimbal[:3, :3], gimbal.T_world_gimbal[:3, 3]
     pan, tilt = gimbal.pan, gimbal.tilt
@@ -127,7 +127,8 @@ def pair_residuals_and_jacobian(cameras: dict, gimbals: dict, cams: list, th: np
         G = J_cv[:, 3:6].reshape(n, 2, 3) @ R_cw  # d uv / d p_world
         Jc = np.zeros((n, 2, 10))
         for j in range(2):  # this camera's pan and tilt: the camera turns, the points turn back
-            v = (p_w - q[j]) @ skew(om[j]).T  # ω × (p - q)
+            x, y, z = om[j]
+            v = (p_w - q[j]) @ np.array([[0.0, z, -y], [-z, 0.0, x], [y, -x, 0.0]])  # ω × (p - q)
             Jc[:, :, 2 * k + j] = -np.einsum("nij,nj->ni", G, v)
         # board increment: d p_w = w × a + dt, so d uv_i / dw = a × g_i for each row g_i of G
         g0, g1, g2 = G[..., 0], G[..., 1], G[..., 2]
@@ -161,7 +162,7 @@ def _gauss_newton(cameras, gimbals, cams, th0, sig, board_points, T_wb0, shift, 
         Js = Jw * scale
         step = np.linalg.solve(Js.T @ Js, -(Js.T @ rw)) * scale
         x = x + step[:4]
-        T_wb = make_T(exp_so3(step[4:7]) @ T_wb[:3, :3], T_wb[:3, 3] + step[7:10])
+        T_wb = make_T(cv2.Rodrigues(step[4:7])[0] @ T_wb[:3, :3], T_wb[:3, 3] + step[7:10])
         if np.all(np.abs(step[:4]) < 1e-3 * sig) and np.linalg.norm(step[4:]) < 1e-7:
             break
     r, Jw, _rw = system(x, T_wb)
@@ -195,7 +196,7 @@ def _scipy_fit(cameras, gimbals, cams, th0, sig, board_points, T_wb0, shift, *, 
 
 def refine_measurement(pair_markers: dict, angles_rad: dict, cameras: dict, gimbals: dict, board,
                        T_world_board0: np.ndarray, *, min_markers: int = 4, sigma_px: float = 0.3,
-                       shift_m: dict | None = None):
+                       shift_m: dict | None = None, solver: str = "gauss-newton"):
     """The measure hook: matched board corners of both cameras -> :class:`RefinedAngles`, or
     None when a camera sees fewer than ``min_markers`` board markers."""
     pts = {}
@@ -207,7 +208,7 @@ def refine_measurement(pair_markers: dict, angles_rad: dict, cameras: dict, gimb
         pts[c] = (board.corners_of(ids[on]).reshape(-1, 3), np.asarray(corners, float)[on].reshape(-1, 2))
     sig = {c: (angle_prior_sigma_rad(gimbals[c].pan), angle_prior_sigma_rad(gimbals[c].tilt)) for c in angles_rad}
     return refine_pair_angles(cameras, gimbals, angles_rad, pts, T_world_board0, sigma_rad=sig, sigma_px=sigma_px,
-                              shift_m=shift_m)
+                              shift_m=shift_m, solver=solver)
 
 
 def remeasure(pair, T_world_cam: dict, tri, pose, *, cameras: dict, gimbals: dict, board, config):

@@ -175,8 +175,10 @@ class MeasureConfig:
     encoder_model: bool = True
     lens_model: bool = True
     #: per-frame refinement of the four axis angles from the board in both views
-    #: (:mod:`tracker.angle_refine`); off by default until it is measured on the honest rig
-    refine_angles: bool = False
+    #: (:mod:`tracker.angle_refine`, analytic-Jacobian Gauss-Newton, a few ms per pair; on the
+    #: honest rig it lowers the tip error with the shipped calibration and with the oracle:
+    #: experiments/README.md). False: the encoder (and play-model) angles as they are.
+    refine_angles: bool = True
 
 
 @dataclass

@@ -33,9 +33,6 @@ def register(sub, group) -> None:
                        "circle-fit geometry)")
         p.add_argument("--disable", action="append", default=[], metavar="MODEL",
                        help=f"switch one compensation model off (ablation; repeatable): {', '.join(MODELS)}")
-        p.add_argument("--refine-angles", action="store_true",
-                       help="refine the four gimbal angles per frame from the board in both views (tracker.angle_refine; "
-                       "off by default: ~0.1-1.6 s per pair on the shared 2-core machine)")
         p.add_argument("--out", default=out_default, metavar="DIR", help=f"output directory (default {out_default})")
         p.add_argument("--json", action="store_true", help="print one JSON object {\"rows\": [...], ...} on stdout")
 
@@ -83,8 +80,6 @@ def _tracker_config(args) -> dict:
     from experiments.setup import model_overrides
 
     out = model_overrides(naive=args.naive, disable=args.disable)
-    if args.refine_angles:
-        out["measure.refine_angles"] = True
     if args.method:
         out["measure.method"] = args.method
     return out

@@ -81,9 +81,9 @@ def register(sub, group) -> None:
                    help="virtual rig crane motion (default: the YAML's, slewing +-60 deg)")
     p.add_argument("--boom-deg", type=float, default=None, help="virtual rig: boom angle of the slewing motion [deg]")
     p.add_argument("--no-roi", action="store_true", help="always detect on the full frame")
-    p.add_argument("--refine-angles", action="store_true",
-                   help="refine the four gimbal angles per frame from the board in both views (off by default: "
-                   "~0.1-1.6 s per pair on the shared 2-core machine, too slow for 30 Hz; use with --clock sim)")
+    p.add_argument("--no-refine-angles", action="store_true",
+                   help="do not refine the four gimbal angles per frame from the board in both views "
+                   "(tracker.angle_refine, on by default: a few ms per pair)")
     p.add_argument("--backlash-deg", type=float, default=None,
                    help="gear backlash at the gimbal axes to compensate [deg] (default: each axis's backlash_rad "
                    "of the rig file)")
@@ -325,7 +325,7 @@ def _track(args) -> int:
         profile = vr.servo_profile if vr else {}
         cfg = TrackerConfig(frame_period_s=1.0 / frame_rate).overridden({
             "measure.method": args.method, "filter.model": args.filter, "play.backlash_rad": backlash,
-            "detection.use_roi": not args.no_roi, "measure.refine_angles": bool(args.refine_angles),
+            "detection.use_roi": not args.no_roi, "measure.refine_angles": not args.no_refine_angles,
             "servo.profile_velocity": int(profile.get("profile_velocity", 300)),
             "servo.profile_acceleration": int(profile.get("profile_acceleration", 80))})
         # the boom angle comes from the rig file's crane_arm (calibration step 4 or a data sheet)

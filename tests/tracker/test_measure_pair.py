@@ -42,6 +42,7 @@ def _setup(noise_px: float = 0.0, seed: int = 0):
 
 
 def _measure(pair, cams, gimbals, board, **cfg):
+    cfg.setdefault("refine_angles", False)  # the encoder angles as they are, unless a test asks
     return measure_pair(pair, cameras=cams, gimbals=gimbals, board=board, config=MeasureConfig(**cfg))
 
 
@@ -120,14 +121,10 @@ def test_motion_compensation_makes_unsynchronised_exposures_simultaneous():
 
 
 def test_angle_refinement_hook_corrects_a_differential_angle_error():
-    """With MeasureConfig.refine_angles (tracker.angle_refine) opposite angle errors of the two
-    cameras, which the encoders do not see, are taken out by the board in both views (a common
-    tilt of both is a rigid motion of the scene: no image shows it, the prior keeps it)."""
-    from dataclasses import dataclass
-
-    @dataclass
-    class RefineConfig(MeasureConfig):
-        refine_angles: bool = True
+    """With MeasureConfig.refine_angles (tracker.angle_refine; the default) opposite angle errors
+    of the two cameras, which the encoders do not see, are taken out by the board in both views (a
+    common tilt of both is a rigid motion of the scene: no image shows it, the prior keeps it)."""
+    assert MeasureConfig().refine_angles
 
     pair, cams, gimbals, board, tip = _setup(noise_px=0.2, seed=5)
     c0, c1 = list(cams)
@@ -137,7 +134,7 @@ def test_angle_refinement_hook_corrects_a_differential_angle_error():
     e_noise = np.linalg.norm(_measure(pair, cams, gimbals, board).tip_world_m - tip)  # true angles
     pair = replace(pair, angles_rad=wrong)
     plain = _measure(pair, cams, gimbals, board)
-    ref = measure_pair(pair, cameras=cams, gimbals=gimbals, board=board, config=RefineConfig())
+    ref = measure_pair(pair, cameras=cams, gimbals=gimbals, board=board, config=MeasureConfig())
     e_plain, e_ref = np.linalg.norm(plain.tip_world_m - tip), np.linalg.norm(ref.tip_world_m - tip)
     # the relative rotation comes from the board's orientation in each view, which a 0.3 m board
     # at 5 m gives to ~0.05 deg: the prior keeps part of the error (measured: 15 -> 5.8 mm, noise alone 0.7)
