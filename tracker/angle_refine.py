@@ -33,6 +33,7 @@ class RefinedAngles:
     T_world_board: np.ndarray
     rms_px: float
     n_points: int
+    cost: float = 0.0  # the MAP objective at the solution (robust image terms + prior), for comparing fits
 
 
 def angle_prior_sigma_rad(axis, *, unmodelled_rad: float = np.radians(0.03)) -> float:
@@ -70,10 +71,10 @@ def refine_pair_angles(cameras: dict, gimbals: dict, angles_rad: dict, board_poi
     sig = np.array([sigma_rad[c] for c in cams], float).reshape(-1)
     shift = {c: np.zeros(3) if shift_m is None or c not in shift_m else np.asarray(shift_m[c], float) for c in cams}
     if solver == "gauss-newton":
-        x, T_wb, r_img, J = _gauss_newton(cameras, gimbals, cams, th0, sig, board_points, T_world_board0, shift,
+        x, T_wb, r_img, J, cost = _gauss_newton(cameras, gimbals, cams, th0, sig, board_points, T_world_board0, shift,
                                           sigma_px=sigma_px, f_scale=f_scale, max_iter=max_iter)
     elif solver == "scipy":
-        x, T_wb, r_img, J = _scipy_fit(cameras, gimbals, cams, th0, sig, board_points, T_world_board0, shift,
+        x, T_wb, r_img, J, cost = _scipy_fit(cameras, gimbals, cams, th0, sig, board_points, T_world_board0, shift,
                                        sigma_px=sigma_px, f_scale=f_scale, max_nfev=max_nfev)
     else:
         raise ValueError(f"solver must be 'gauss-newton' or 'scipy', got {solver!r}")
@@ -88,7 +89,7 @@ def refine_pair_angles(cameras: dict, gimbals: dict, angles_rad: dict, board_poi
         angles_rad={c: (float(ang[2 * k]), float(ang[2 * k + 1])) for k, c in enumerate(cams)},
         sigma_rad={c: (float(sd[2 * k]), float(sd[2 * k + 1])) for k, c in enumerate(cams)},
         delta_rad={c: (float(x[2 * k]), float(x[2 * k + 1])) for k, c in enumerate(cams)},
-        T_world_board=T_wb, rms_px=float(np.sqrt(np.mean(r_img**2) * 2)), n_points=n_pts)
+        T_world_board=T_wb, rms_px=float(np.sqrt(np.nanmean(r_img**2) * 2)), n_points=n_pts, cost=float(cost))
 
 
 def _camera_pose(gimbal, pan_rad: float, tilt_rad: float, shift: np.ndarray):
@@ -166,7 +167,9 @@ def _gauss_newton(cameras, gimbals, cams, th0, sig, board_points, T_wb0, shift, 
         if np.all(np.abs(step[:4]) < 1e-3 * sig) and np.linalg.norm(step[4:]) < 1e-7:
             break
     r, Jw, _rw = system(x, T_wb)
-    return x, T_wb, r, Jw
+    z = np.nan_to_num(r / sigma_px, nan=0.0)
+    cost = float(np.sum(f_scale**2 * (np.sqrt(1.0 + (z / f_scale) ** 2) - 1.0)) + 0.5 * np.sum((x / sig) ** 2))
+    return x, T_wb, r, Jw, cost
 
 
 def _scipy_fit(cameras, gimbals, cams, th0, sig, board_points, T_wb0, shift, *, sigma_px, f_scale, max_nfev):
@@ -191,14 +194,41 @@ def _scipy_fit(cameras, gimbals, cams, th0, sig, board_points, T_wb0, shift, *, 
     res = least_squares(resid, np.zeros(10), loss="soft_l1", f_scale=f_scale, max_nfev=max_nfev,
                         x_scale=np.r_[sig, [1e-3] * 3, [1e-3] * 3])
     n2 = len(res.fun) - 4
-    return res.x[:4], board(res.x), res.fun[:n2] * sigma_px, res.jac
+    return res.x[:4], board(res.x), res.fun[:n2] * sigma_px, res.jac, res.cost
+
+
+def balance_flank_alternative(gimbal, tilt_rad: float, band_rad: float,
+                              up_world: np.ndarray = (0.0, 0.0, 1.0)) -> float | None:
+    """The tilt angle on the other flank [rad] when ``tilt_rad`` lies within ``band_rad`` of a
+    preloaded tilt's gravity balance angle, else None.
+
+    There gravity's torque is too small to hold the gear against the axis's own acceleration
+    (the servo's profile accelerates and brakes within every 33 ms goal: up to ~10 rad/s² at the
+    output on the virtual rig, against gravity's ~120 rad/s² per radian from the balance, so
+    +-5 deg), and the gear sits on either flank, one backlash apart: the play model's choice
+    (:meth:`tracker.play.PlayModel.output_rad`: the home flank unless gravity's torque has the
+    other sign) or the other one. Needs the axis's backlash in the rig file."""
+    from tracker.play import gravity_torque_sign
+
+    t = gimbal.tilt
+    if not getattr(t, "gravity_flank", 0) or t.backlash_rad <= 0 or band_rad <= 0:
+        return None
+    if gravity_torque_sign(gimbal, tilt_rad - band_rad, up_world) == gravity_torque_sign(gimbal, tilt_rad + band_rad, up_world):
+        return None
+    home = gravity_torque_sign(gimbal, 0.0, up_world)
+    jump = t.sign * t.gravity_flank * t.backlash_rad
+    # the play model chose the home flank (the encoder angle) where gravity's sign is home's
+    return tilt_rad + jump if gravity_torque_sign(gimbal, tilt_rad, up_world) in (0, home) else tilt_rad - jump
 
 
 def refine_measurement(pair_markers: dict, angles_rad: dict, cameras: dict, gimbals: dict, board,
                        T_world_board0: np.ndarray, *, min_markers: int = 4, sigma_px: float = 0.3,
-                       shift_m: dict | None = None, solver: str = "gauss-newton"):
+                       shift_m: dict | None = None, solver: str = "gauss-newton", balance_band_rad: float = 0.0):
     """The measure hook: matched board corners of both cameras -> :class:`RefinedAngles`, or
-    None when a camera sees fewer than ``min_markers`` board markers."""
+    None when a camera sees fewer than ``min_markers`` board markers. A preloaded tilt within
+    ``balance_band_rad`` of its balance angle (:func:`balance_flank_alternative`) is fitted on
+    both flanks, the prior centred on each, and the fit with the lower MAP cost is kept (the
+    images decide the flank; the two flanks equally likely there)."""
     pts = {}
     for c in angles_rad:
         ids, corners = pair_markers[c]
@@ -207,8 +237,14 @@ def refine_measurement(pair_markers: dict, angles_rad: dict, cameras: dict, gimb
             return None
         pts[c] = (board.corners_of(ids[on]).reshape(-1, 3), np.asarray(corners, float)[on].reshape(-1, 2))
     sig = {c: (angle_prior_sigma_rad(gimbals[c].pan), angle_prior_sigma_rad(gimbals[c].tilt)) for c in angles_rad}
-    return refine_pair_angles(cameras, gimbals, angles_rad, pts, T_world_board0, sigma_rad=sig, sigma_px=sigma_px,
-                              shift_m=shift_m, solver=solver)
+    starts = [dict(angles_rad)]
+    for c, (pan, tilt) in angles_rad.items():
+        alt = balance_flank_alternative(gimbals[c], tilt, balance_band_rad)
+        if alt is not None:
+            starts += [{**s, c: (pan, alt)} for s in starts]
+    fits = [refine_pair_angles(cameras, gimbals, s, pts, T_world_board0, sigma_rad=sig, sigma_px=sigma_px,
+                               shift_m=shift_m, solver=solver) for s in starts]
+    return min(fits, key=lambda r: r.cost)
 
 
 def remeasure(pair, T_world_cam: dict, tri, pose, *, cameras: dict, gimbals: dict, board, config):
@@ -225,7 +261,7 @@ def remeasure(pair, T_world_cam: dict, tri, pose, *, cameras: dict, gimbals: dic
         shift = {c: -np.asarray(pair.velocity_m_s, float) * ((pair.t_exposure_ns[c] - pair.t_pair_ns) * 1e-9) for c in cams}
     try:
         r = refine_measurement(pair.markers, {c: tuple(pair.angles_rad[c]) for c in cams}, cameras, gimbals, board,
-                               pose.T_world_board, shift_m=shift)
+                               pose.T_world_board, shift_m=shift, balance_band_rad=config.balance_band_rad)
     except (ValueError, np.linalg.LinAlgError):
         return T_world_cam, tri, pose
     if r is None:

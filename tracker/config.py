@@ -179,6 +179,9 @@ class MeasureConfig:
     #: honest rig it lowers the tip error with the shipped calibration and with the oracle:
     #: experiments/README.md). False: the encoder (and play-model) angles as they are.
     refine_angles: bool = True
+    #: near a preloaded tilt's gravity balance angle (within this) the refinement fits both gear
+    #: flanks and keeps the better (:func:`tracker.angle_refine.balance_flank_alternative`); 0: off
+    balance_band_rad: float = 0.0873  # 5 deg
 
 
 @dataclass

@@ -147,3 +147,89 @@ def test_live_solver_agrees_with_the_scipy_reference():
     assert abs(fast.rms_px - ref.rms_px) < 0.01
     with pytest.raises(ValueError, match="solver"):
         refine_pair_angles(cams, g, enc_th, pts, T_wb, sigma_rad=sig, solver="newton")
+
+
+def _balanced_gimbal(m, target, lever_m=0.05):
+    """``m`` with its camera centre straight above the tilt axis when aimed at ``target``: the
+    preloaded tilt at its gravity balance angle there (returns the aimed angles)."""
+    from vision.gimbal import rotation_about
+
+    for _ in range(3):  # moving the centre moves the aim a little: iterate
+        th = np.array(m.angles_from_ticks(*cs.aim_ticks(m, target)))
+        up_base = m.T_world_gimbal[:3, :3].T @ [0.0, 0.0, 1.0]
+        R_t = rotation_about(m.tilt.omega, th[1])
+        c = m.M_gimbal_cam[:3, 3] - m.tilt.q_m
+        along = (c @ m.tilt.omega) * m.tilt.omega
+        up_perp = up_base - (up_base @ m.tilt.omega) * m.tilt.omega
+        m.M_gimbal_cam[:3, 3] = m.tilt.q_m + along + R_t.T @ (lever_m * up_perp / np.linalg.norm(up_perp))
+    return np.array(m.angles_from_ticks(*cs.aim_ticks(m, target)))
+
+
+def test_balance_flank_alternative_only_near_the_balance_angle():
+    from tracker.angle_refine import balance_flank_alternative
+    from tracker.play import gravity_torque_sign
+
+    m = cs.gimbal_in_world([-1.5, -6.0, 0.0], 0.0, servo_ids=(1, 2))
+    th_bal = _balanced_gimbal(m, np.array([0.0, 0.0, 1.2]))[1]
+    b = np.radians(0.2)
+    assert balance_flank_alternative(m, th_bal, np.radians(5)) is None  # a free tilt: no preload
+    m.tilt.gravity_flank, m.tilt.backlash_rad = 1, b
+    up = np.array([0.0, 0.0, 1.0])
+    assert gravity_torque_sign(m, th_bal - 0.01, up) != gravity_torque_sign(m, th_bal + 0.01, up)
+    for d in (-np.radians(3), np.radians(3)):
+        alt = balance_flank_alternative(m, th_bal + d, np.radians(5))
+        assert alt is not None and abs(abs(alt - (th_bal + d)) - b) < 1e-12
+    assert balance_flank_alternative(m, th_bal + np.radians(8), np.radians(5)) is None
+    assert balance_flank_alternative(m, th_bal, 0.0) is None
+
+
+def test_refinement_picks_the_flank_near_the_balance_angle():
+    """cam0's preloaded tilt at its balance angle, its gear on the flank the play model did not
+    choose (one backlash, 0.2 deg, off). The board in both views fixes the two tilts' difference
+    either way, but not their common part: with the prior on the wrong flank the fit splits the
+    error between the cameras (a common tilt of b/2 is left, a rigid turn of the whole scene,
+    ~9 mm at 5 m); the two-flank fit keeps the flank whose prior agrees, and both tilts are right."""
+    from tracker.angle_refine import balance_flank_alternative, refine_measurement
+    from tracker.board import BoardModel
+
+    rng = np.random.default_rng(7)
+    cam = cs.camera()
+    g = {"cam0": cs.gimbal_in_world([-1.5, -6.0, 0.0], 0.0, servo_ids=(1, 2)),
+         "cam1": cs.gimbal_in_world([1.5, -6.0, 0.0], 0.0, servo_ids=(3, 4))}
+    target = np.array([0.0, 0.0, 1.2])
+    true_th = {"cam0": _balanced_gimbal(g["cam0"], target),
+               "cam1": np.array(g["cam1"].angles_from_ticks(*cs.aim_ticks(g["cam1"], target)))}
+    b = np.radians(0.2)
+    g["cam0"].tilt.backlash_rad = b
+    T_wb = make_T(exp_so3([np.pi / 2 + 0.2, 0.1, 0.0]), target)
+    P = _board_points(n=2, pitch=0.08, size=0.06)  # four markers, about as few as the tip board's five
+    board = BoardModel(ids=np.arange(len(P) // 4), corners_board_m=P.reshape(-1, 4, 3), tip_point_m=np.zeros(3),
+                       tracked_id=0)
+    markers = {}
+    for c, m in g.items():
+        T_cb = invert_T(m.T_world_cam(*true_th[c])) @ T_wb
+        uv = cam.project(P @ T_cb[:3, :3].T + T_cb[:3, 3]) + rng.normal(0, 0.3, (len(P), 2))
+        markers[c] = (board.ids, uv.reshape(-1, 4, 2))
+    # the play model's angle: the other flank, the one whose alternative is the truth (the flank
+    # the load holds at home, gravity_flank, is the physics's: the one that makes this consistent)
+    th_t = true_th["cam0"][1]
+    for flank in (1, -1):
+        g["cam0"].tilt.gravity_flank = flank
+        wrong = [t for t in (th_t - b, th_t + b) if abs(balance_flank_alternative(g["cam0"], t, np.radians(5)) - th_t) < 1e-12]
+        if wrong:
+            break
+    wrong = wrong[0]
+    angles = {"cam0": (true_th["cam0"][0], wrong), "cam1": tuple(true_th["cam1"])}
+    kw = dict(pair_markers=markers, angles_rad=angles, cameras={c: cam for c in g}, gimbals=g, board=board,
+              T_world_board0=T_wb)
+
+    def tilt_err_deg(r):  # both cameras' tilt errors
+        return np.degrees([r.angles_rad[c][1] - true_th[c][1] for c in ("cam0", "cam1")])
+
+    two = refine_measurement(**kw, balance_band_rad=np.radians(5))
+    one = refine_measurement(**kw, balance_band_rad=0.0)
+    assert np.all(np.abs(tilt_err_deg(two)) < 0.02), tilt_err_deg(two)
+    e_one = tilt_err_deg(one)
+    assert abs(e_one[0] - e_one[1]) < 0.02  # the difference is right without it too
+    assert abs(np.mean(e_one)) > 0.07, e_one  # the common part is not: ~ b/2 = 0.1 deg
+    assert two.cost < one.cost
