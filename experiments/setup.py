@@ -99,8 +99,6 @@ MODELS: dict[str, dict[str, object]] = {
     "motion_compensation": {"measure.motion_compensation": False},
     # the per-frame refinement of the four axis angles from the board in both views
     "angle_refine": {"measure.refine_angles": False},
-    # the refinement's two-flank fit near a preloaded tilt's balance angle (needs its backlash)
-    "balance_flank": {"measure.balance_band_rad": 0.0},
 }
 
 

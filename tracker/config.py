@@ -180,8 +180,10 @@ class MeasureConfig:
     #: experiments/README.md). False: the encoder (and play-model) angles as they are.
     refine_angles: bool = True
     #: near a preloaded tilt's gravity balance angle (within this) the refinement fits both gear
-    #: flanks and keeps the better (:func:`tracker.angle_refine.balance_flank_alternative`); 0: off
-    balance_band_rad: float = 0.0873  # 5 deg
+    #: flanks and keeps the better (:func:`tracker.angle_refine.balance_flank_alternative`; needs
+    #: the tilt's backlash in the rig file). 0 (off) by default: with the oracle rig at boom 121.2
+    #: deg (5 deg) it did not lower flatness or parallelism (experiments/README.md)
+    balance_band_rad: float = 0.0
 
 
 @dataclass
