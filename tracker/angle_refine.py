@@ -41,7 +41,8 @@ def angle_prior_sigma_rad(axis, *, unmodelled_rad: float = np.radians(0.03)) -> 
     model's uncertainty, the tick quantisation (1/sqrt 12) and the servo's +-1 tick hunting, half
     the backlash's uncertainty (the flank offset is +-b/2), and ``unmodelled_rad`` for what no
     model holds (the gimbal gear's eccentricity, 0.01-0.04 deg; a flank change under load)."""
-    enc = np.asarray(axis.encoder_fourier_sigma_ticks, float)
+    # the horn's harmonics and, where the rig file has it, the gimbal gear's once-per-turn term
+    enc = np.r_[np.ravel(axis.encoder_fourier_sigma_ticks), np.ravel(getattr(axis, "gear_fourier_sigma_ticks", []))]
     enc_rad = float(np.sqrt(np.sum(enc**2))) * axis.rad_per_tick if enc.size else 0.0
     ticks = axis.rad_per_tick * np.sqrt(1 / 12 + 2 / 3)
     return float(np.sqrt(enc_rad**2 + ticks**2 + (axis.backlash_sigma_rad / 2) ** 2 + unmodelled_rad**2))

@@ -80,7 +80,10 @@ def test_prior_sigma_from_the_rig_file_models():
     base = angle_prior_sigma_rad(m.pan)
     m.pan.encoder_fourier_sigma_ticks = [[0.5, 0.5]]
     m.pan.backlash_sigma_rad = np.radians(0.01)
-    assert angle_prior_sigma_rad(m.pan) > base > np.radians(0.03)
+    with_encoder = angle_prior_sigma_rad(m.pan)
+    assert with_encoder > base > np.radians(0.03)
+    m.pan.gear_fourier_sigma_ticks = [0.5, 0.5]  # the gimbal gear's once-per-turn term, where calibrated
+    assert angle_prior_sigma_rad(m.pan) > with_encoder
 
 
 @pytest.mark.parametrize("solver", ["gauss-newton", "scipy"])
