@@ -181,8 +181,8 @@ class MeasureConfig:
     refine_angles: bool = True
     #: near a preloaded tilt's gravity balance angle (within this) the refinement fits both gear
     #: flanks and keeps the better (:func:`tracker.angle_refine.balance_flank_alternative`; needs
-    #: the tilt's backlash in the rig file). 0 (off) by default: with the oracle rig at boom 121.2
-    #: deg (5 deg) it did not lower flatness or parallelism (experiments/README.md)
+    #: the tilt's backlash in the rig file). 0 (off) by default: at booms 106.9-121.2 deg (5 deg)
+    #: it lowered the tip RMS but not flatness or parallelism (experiments/README.md)
     balance_band_rad: float = 0.0
 
 
