@@ -9,8 +9,11 @@ and the prior ``δ / σ_θ`` of each axis (encoder and play uncertainty: the rig
 A robust loss keeps a mismatched corner from pulling. The result is the refined angles with
 their posterior standard deviations (Gauss-Newton covariance), and the board pose.
 
-Pure computation (SciPy's least squares), called from :func:`tracker.measure.measure_pair`
-when ``MeasureConfig.refine_angles`` is on.
+Pure computation, called from :func:`tracker.measure.measure_pair` when
+``MeasureConfig.refine_angles`` is on (the default): a few iteratively reweighted Gauss-Newton
+steps with an analytic Jacobian (:func:`pair_residuals_and_jacobian`), a few ms per pair; SciPy's
+``least_squares`` with a numerical Jacobian is kept as the reference (``solver="scipy"``;
+``python -m experiments.refine_bench`` times both).
 """
 
 from __future__ import annotations
