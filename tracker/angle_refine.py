@@ -9,17 +9,22 @@ and the prior ``δ / σ_θ`` of each axis (encoder and play uncertainty: the rig
 A robust loss keeps a mismatched corner from pulling. The result is the refined angles with
 their posterior standard deviations (Gauss-Newton covariance), and the board pose.
 
-Pure computation (SciPy's least squares), called from :func:`tracker.measure.measure_pair`
-when ``MeasureConfig.refine_angles`` is on.
+Pure computation, called from :func:`tracker.measure.measure_pair` when
+``MeasureConfig.refine_angles`` is on (the default): a few iteratively reweighted Gauss-Newton
+steps with an analytic Jacobian (:func:`pair_residuals_and_jacobian`), a few ms per pair; SciPy's
+``least_squares`` with a numerical Jacobian is kept as the reference (``solver="scipy"``;
+``python -m experiments.refine_bench`` times both).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from scipy.optimize import least_squares
 
+from vision.gimbal import rotation_about
 from vision.transforms import exp_so3, invert_T, make_T
 
 
@@ -31,6 +36,7 @@ class RefinedAngles:
     T_world_board: np.ndarray
     rms_px: float
     n_points: int
+    cost: float = 0.0  # the MAP objective at the solution (robust image terms + prior), for comparing fits
 
 
 def angle_prior_sigma_rad(axis, *, unmodelled_rad: float = np.radians(0.03)) -> float:
@@ -38,7 +44,8 @@ def angle_prior_sigma_rad(axis, *, unmodelled_rad: float = np.radians(0.03)) -> 
     model's uncertainty, the tick quantisation (1/sqrt 12) and the servo's +-1 tick hunting, half
     the backlash's uncertainty (the flank offset is +-b/2), and ``unmodelled_rad`` for what no
     model holds (the gimbal gear's eccentricity, 0.01-0.04 deg; a flank change under load)."""
-    enc = np.asarray(axis.encoder_fourier_sigma_ticks, float)
+    # the horn's harmonics and, where the rig file has it, the gimbal gear's once-per-turn term
+    enc = np.r_[np.ravel(axis.encoder_fourier_sigma_ticks), np.ravel(getattr(axis, "gear_fourier_sigma_ticks", []))]
     enc_rad = float(np.sqrt(np.sum(enc**2))) * axis.rad_per_tick if enc.size else 0.0
     ticks = axis.rad_per_tick * np.sqrt(1 / 12 + 2 / 3)
     return float(np.sqrt(enc_rad**2 + ticks**2 + (axis.backlash_sigma_rad / 2) ** 2 + unmodelled_rad**2))
@@ -46,7 +53,8 @@ def angle_prior_sigma_rad(axis, *, unmodelled_rad: float = np.radians(0.03)) -> 
 
 def refine_pair_angles(cameras: dict, gimbals: dict, angles_rad: dict, board_points: dict,
                        T_world_board0: np.ndarray, *, sigma_rad: dict, sigma_px: float = 0.3,
-                       f_scale: float = 3.0, max_nfev: int = 30, shift_m: dict | None = None) -> RefinedAngles:
+                       f_scale: float = 3.0, shift_m: dict | None = None, solver: str = "gauss-newton",
+                       max_iter: int = 3, max_nfev: int = 30) -> RefinedAngles:
     """MAP correction of both gimbals' angles (module docstring).
 
     cameras / gimbals : {camera: CameraModel} / {camera: GimbalModel} (world base poses).
@@ -57,11 +65,120 @@ def refine_pair_angles(cameras: dict, gimbals: dict, angles_rad: dict, board_poi
     shift_m : {camera: (3,)} added to each camera centre (the motion compensation of
         :func:`tracker.measure.motion_compensated`: one board pose at the pair time although the
         cameras exposed a few ms apart while the board moved); None: no shift.
+    solver : "gauss-newton" (the live one: analytic Jacobian, iteratively reweighted
+        Gauss-Newton, ``max_iter`` steps from the encoder angles) or "scipy" (SciPy's
+        ``least_squares`` with a numerical Jacobian, ``max_nfev`` evaluations: the reference the
+        fast one is benchmarked and tested against; ~100x slower).
     """
     cams = list(angles_rad)
     th0 = np.array([angles_rad[c] for c in cams], float).reshape(-1)
     sig = np.array([sigma_rad[c] for c in cams], float).reshape(-1)
-    R0, t0 = T_world_board0[:3, :3], T_world_board0[:3, 3]
+    shift = {c: np.zeros(3) if shift_m is None or c not in shift_m else np.asarray(shift_m[c], float) for c in cams}
+    if solver == "gauss-newton":
+        x, T_wb, r_img, J, cost = _gauss_newton(cameras, gimbals, cams, th0, sig, board_points, T_world_board0, shift,
+                                          sigma_px=sigma_px, f_scale=f_scale, max_iter=max_iter)
+    elif solver == "scipy":
+        x, T_wb, r_img, J, cost = _scipy_fit(cameras, gimbals, cams, th0, sig, board_points, T_world_board0, shift,
+                                       sigma_px=sigma_px, f_scale=f_scale, max_nfev=max_nfev)
+    else:
+        raise ValueError(f"solver must be 'gauss-newton' or 'scipy', got {solver!r}")
+    try:
+        cov = np.linalg.inv(J.T @ J)
+    except np.linalg.LinAlgError:
+        cov = np.linalg.pinv(J.T @ J)
+    sd = np.sqrt(np.maximum(np.diag(cov)[:4], 0.0))
+    n_pts = sum(len(board_points[c][0]) for c in cams)
+    ang = th0 + x[:4]
+    return RefinedAngles(
+        angles_rad={c: (float(ang[2 * k]), float(ang[2 * k + 1])) for k, c in enumerate(cams)},
+        sigma_rad={c: (float(sd[2 * k]), float(sd[2 * k + 1])) for k, c in enumerate(cams)},
+        delta_rad={c: (float(x[2 * k]), float(x[2 * k + 1])) for k, c in enumerate(cams)},
+        T_world_board=T_wb, rms_px=float(np.sqrt(np.nanmean(r_img**2) * 2)), n_points=n_pts, cost=float(cost))
+
+
+def _camera_pose(gimbal, pan_rad: float, tilt_rad: float, shift: np.ndarray):
+    """The (shifted) camera pose and both axes in the world: (T_world_cam, ω (2, 3), q (2, 3)),
+    the tilt axis carried by the pan rotation (the product of exponentials' space Jacobian)."""
+    T_wc = gimbal.T_world_cam(pan_rad, tilt_rad)
+    T_wc[:3, 3] += shift
+    R_wg, t_wg = gimbal.T_world_gimbal[:3, :3], gimbal.T_world_gimbal[:3, 3]
+    pan, tilt = gimbal.pan, gimbal.tilt
+    R1 = rotation_about(pan.omega, pan_rad)
+    om = np.stack([R_wg @ pan.omega, R_wg @ R1 @ tilt.omega])
+    q = np.stack([R_wg @ pan.q_m + t_wg, R_wg @ (R1 @ (tilt.q_m - pan.q_m) + pan.q_m) + t_wg]) + shift
+    return T_wc, om, q
+
+
+def pair_residuals_and_jacobian(cameras: dict, gimbals: dict, cams: list, th: np.ndarray, board_points: dict,
+                                T_world_board: np.ndarray, shift: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Image residuals [px] (2 N,) of every board corner in every camera at the angles ``th``
+    (pan, tilt per camera, in ``cams`` order) and the board pose, and their analytic Jacobian
+    (2 N, 4 + 6) with respect to the four angles and the board's left increment (rotation
+    vector, then translation, world frame). The projection's Jacobian is OpenCV's
+    (``projectPoints`` of the camera-frame points: its derivative by ``tvec``); the gimbal's is the
+    screw axes' (a point moves by ω × (p - q) per radian about an axis through q)."""
+    R_b, t_b = T_world_board[:3, :3], T_world_board[:3, 3]
+    res, jac = [], []
+    for k, c in enumerate(cams):
+        P, uv = board_points[c]
+        cam = cameras[c]
+        T_wc, om, q = _camera_pose(gimbals[c], th[2 * k], th[2 * k + 1], shift[c])
+        R_cw = T_wc[:3, :3].T
+        a = P @ R_b.T  # board points rotated into the world, before the translation
+        p_w = a + t_b
+        p_c = (p_w - T_wc[:3, 3]) @ R_cw.T
+        proj, J_cv = cv2.projectPoints(p_c.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), cam.K, cam.dist)
+        n = len(P)
+        G = J_cv[:, 3:6].reshape(n, 2, 3) @ R_cw  # d uv / d p_world
+        Jc = np.zeros((n, 2, 10))
+        for j in range(2):  # this camera's pan and tilt: the camera turns, the points turn back
+            x, y, z = om[j]
+            v = (p_w - q[j]) @ np.array([[0.0, z, -y], [-z, 0.0, x], [y, -x, 0.0]])  # ω × (p - q)
+            Jc[:, :, 2 * k + j] = -np.einsum("nij,nj->ni", G, v)
+        # board increment: d p_w = w × a + dt, so d uv_i / dw = a × g_i for each row g_i of G
+        g0, g1, g2 = G[..., 0], G[..., 1], G[..., 2]
+        ax, ay, az = a[:, 0:1], a[:, 1:2], a[:, 2:3]
+        Jc[:, :, 4], Jc[:, :, 5], Jc[:, :, 6] = ay * g2 - az * g1, az * g0 - ax * g2, ax * g1 - ay * g0
+        Jc[:, :, 7:10] = G
+        e = proj.reshape(-1, 2) - uv
+        e[p_c[:, 2] <= 0] = np.nan  # behind the camera: no residual (weight 0)
+        res.append(e.ravel())
+        jac.append(Jc.reshape(2 * n, 10))
+    return np.concatenate(res), np.vstack(jac)
+
+
+def _gauss_newton(cameras, gimbals, cams, th0, sig, board_points, T_wb0, shift, *, sigma_px, f_scale, max_iter):
+    """Iteratively reweighted Gauss-Newton on the MAP problem (the soft-L1 loss of the image
+    residuals as IRLS weights, as SciPy's; the angle prior Gaussian). Returns (x, T_world_board,
+    image residuals [px], the weighted Jacobian whose J^T J is the information at the solution)."""
+    prior = np.c_[np.diag(1.0 / sig), np.zeros((4, 6))]
+
+    def system(x, T_wb):
+        r, J = pair_residuals_and_jacobian(cameras, gimbals, cams, th0 + x, board_points, T_wb, shift)
+        z = np.nan_to_num(r / sigma_px, nan=0.0)
+        w = np.where(np.isfinite(r), (1.0 + (z / f_scale) ** 2) ** -0.25, 0.0)  # sqrt of soft-L1's rho'
+        return r, np.vstack([J * (w / sigma_px)[:, None], prior]), np.r_[z * w, x / sig]
+
+    x = np.zeros(4)
+    T_wb = np.array(T_wb0, float)
+    for _ in range(max_iter):
+        _r, Jw, rw = system(x, T_wb)
+        scale = 1.0 / np.linalg.norm(Jw, axis=0)  # columns in rad, rad and m: equilibrate the normal equations
+        Js = Jw * scale
+        step = np.linalg.solve(Js.T @ Js, -(Js.T @ rw)) * scale
+        x = x + step[:4]
+        T_wb = make_T(cv2.Rodrigues(step[4:7])[0] @ T_wb[:3, :3], T_wb[:3, 3] + step[7:10])
+        if np.all(np.abs(step[:4]) < 1e-3 * sig) and np.linalg.norm(step[4:]) < 1e-7:
+            break
+    r, Jw, _rw = system(x, T_wb)
+    z = np.nan_to_num(r / sigma_px, nan=0.0)
+    cost = float(np.sum(f_scale**2 * (np.sqrt(1.0 + (z / f_scale) ** 2) - 1.0)) + 0.5 * np.sum((x / sig) ** 2))
+    return x, T_wb, r, Jw, cost
+
+
+def _scipy_fit(cameras, gimbals, cams, th0, sig, board_points, T_wb0, shift, *, sigma_px, f_scale, max_nfev):
+    """The reference solver: SciPy's robust least squares, numerical Jacobian."""
+    R0, t0 = T_wb0[:3, :3], T_wb0[:3, 3]
 
     def board(x):
         return make_T(exp_so3(x[4:7]) @ R0, t0 + x[7:10])
@@ -70,42 +187,52 @@ def refine_pair_angles(cameras: dict, gimbals: dict, angles_rad: dict, board_poi
         T_wb = board(x)
         out = []
         for k, c in enumerate(cams):
-            th = th0[2 * k: 2 * k + 2] + x[2 * k: 2 * k + 2]
-            T_wc = gimbals[c].T_world_cam(th[0], th[1])
-            if shift_m is not None and c in shift_m:
-                T_wc = T_wc.copy()
-                T_wc[:3, 3] += shift_m[c]
+            T_wc = gimbals[c].T_world_cam(th0[2 * k] + x[2 * k], th0[2 * k + 1] + x[2 * k + 1]).copy()
+            T_wc[:3, 3] += shift[c]
             T_cb = invert_T(T_wc) @ T_wb
             P, uv = board_points[c]
-            p = P @ T_cb[:3, :3].T + T_cb[:3, 3]
-            out.append(((cameras[c].project(p) - uv) / sigma_px).ravel())
+            out.append(((cameras[c].project(P @ T_cb[:3, :3].T + T_cb[:3, 3]) - uv) / sigma_px).ravel())
         out.append(x[:4] / sig)
-        r = np.concatenate(out)
-        return np.nan_to_num(r, nan=1e3)
+        return np.nan_to_num(np.concatenate(out), nan=1e3)
 
-    x0 = np.zeros(10)
-    res = least_squares(resid, x0, loss="soft_l1", f_scale=f_scale, max_nfev=max_nfev, x_scale=np.r_[sig, [1e-3] * 3, [1e-3] * 3])
-    J = res.jac
-    try:
-        cov = np.linalg.inv(J.T @ J)
-    except np.linalg.LinAlgError:
-        cov = np.linalg.pinv(J.T @ J)
-    sd = np.sqrt(np.maximum(np.diag(cov)[:4], 0.0))
-    n_pts = sum(len(board_points[c][0]) for c in cams)
-    r_img = res.fun[: 2 * n_pts] * sigma_px
-    ang = th0 + res.x[:4]
-    return RefinedAngles(
-        angles_rad={c: (float(ang[2 * k]), float(ang[2 * k + 1])) for k, c in enumerate(cams)},
-        sigma_rad={c: (float(sd[2 * k]), float(sd[2 * k + 1])) for k, c in enumerate(cams)},
-        delta_rad={c: (float(res.x[2 * k]), float(res.x[2 * k + 1])) for k, c in enumerate(cams)},
-        T_world_board=board(res.x), rms_px=float(np.sqrt(np.mean(r_img**2) * 2)), n_points=n_pts)
+    res = least_squares(resid, np.zeros(10), loss="soft_l1", f_scale=f_scale, max_nfev=max_nfev,
+                        x_scale=np.r_[sig, [1e-3] * 3, [1e-3] * 3])
+    n2 = len(res.fun) - 4
+    return res.x[:4], board(res.x), res.fun[:n2] * sigma_px, res.jac, res.cost
+
+
+def balance_flank_alternative(gimbal, tilt_rad: float, band_rad: float,
+                              up_world: np.ndarray = (0.0, 0.0, 1.0)) -> float | None:
+    """The tilt angle on the other flank [rad] when ``tilt_rad`` lies within ``band_rad`` of a
+    preloaded tilt's gravity balance angle, else None.
+
+    There gravity's torque is too small to hold the gear against the axis's own acceleration
+    (the servo's profile accelerates and brakes within every 33 ms goal: up to ~10 rad/s² at the
+    output on the virtual rig, against gravity's ~120 rad/s² per radian from the balance, so
+    +-5 deg), and the gear sits on either flank, one backlash apart: the play model's choice
+    (:meth:`tracker.play.PlayModel.output_rad`: the home flank unless gravity's torque has the
+    other sign) or the other one. Needs the axis's backlash in the rig file."""
+    from tracker.play import gravity_torque_sign
+
+    t = gimbal.tilt
+    if not getattr(t, "gravity_flank", 0) or t.backlash_rad <= 0 or band_rad <= 0:
+        return None
+    if gravity_torque_sign(gimbal, tilt_rad - band_rad, up_world) == gravity_torque_sign(gimbal, tilt_rad + band_rad, up_world):
+        return None
+    home = gravity_torque_sign(gimbal, 0.0, up_world)
+    jump = t.sign * t.gravity_flank * t.backlash_rad
+    # the play model chose the home flank (the encoder angle) where gravity's sign is home's
+    return tilt_rad + jump if gravity_torque_sign(gimbal, tilt_rad, up_world) in (0, home) else tilt_rad - jump
 
 
 def refine_measurement(pair_markers: dict, angles_rad: dict, cameras: dict, gimbals: dict, board,
                        T_world_board0: np.ndarray, *, min_markers: int = 4, sigma_px: float = 0.3,
-                       shift_m: dict | None = None):
+                       shift_m: dict | None = None, solver: str = "gauss-newton", balance_band_rad: float = 0.0):
     """The measure hook: matched board corners of both cameras -> :class:`RefinedAngles`, or
-    None when a camera sees fewer than ``min_markers`` board markers."""
+    None when a camera sees fewer than ``min_markers`` board markers. A preloaded tilt within
+    ``balance_band_rad`` of its balance angle (:func:`balance_flank_alternative`) is fitted on
+    both flanks, the prior centred on each, and the fit with the lower MAP cost is kept (the
+    images decide the flank; the two flanks equally likely there)."""
     pts = {}
     for c in angles_rad:
         ids, corners = pair_markers[c]
@@ -114,8 +241,14 @@ def refine_measurement(pair_markers: dict, angles_rad: dict, cameras: dict, gimb
             return None
         pts[c] = (board.corners_of(ids[on]).reshape(-1, 3), np.asarray(corners, float)[on].reshape(-1, 2))
     sig = {c: (angle_prior_sigma_rad(gimbals[c].pan), angle_prior_sigma_rad(gimbals[c].tilt)) for c in angles_rad}
-    return refine_pair_angles(cameras, gimbals, angles_rad, pts, T_world_board0, sigma_rad=sig, sigma_px=sigma_px,
-                              shift_m=shift_m)
+    starts = [dict(angles_rad)]
+    for c, (pan, tilt) in angles_rad.items():
+        alt = balance_flank_alternative(gimbals[c], tilt, balance_band_rad)
+        if alt is not None:
+            starts += [{**s, c: (pan, alt)} for s in starts]
+    fits = [refine_pair_angles(cameras, gimbals, s, pts, T_world_board0, sigma_rad=sig, sigma_px=sigma_px,
+                               shift_m=shift_m, solver=solver) for s in starts]
+    return min(fits, key=lambda r: r.cost)
 
 
 def remeasure(pair, T_world_cam: dict, tri, pose, *, cameras: dict, gimbals: dict, board, config):
@@ -132,7 +265,7 @@ def remeasure(pair, T_world_cam: dict, tri, pose, *, cameras: dict, gimbals: dic
         shift = {c: -np.asarray(pair.velocity_m_s, float) * ((pair.t_exposure_ns[c] - pair.t_pair_ns) * 1e-9) for c in cams}
     try:
         r = refine_measurement(pair.markers, {c: tuple(pair.angles_rad[c]) for c in cams}, cameras, gimbals, board,
-                               pose.T_world_board, shift_m=shift)
+                               pose.T_world_board, shift_m=shift, balance_band_rad=config.balance_band_rad)
     except (ValueError, np.linalg.LinAlgError):
         return T_world_cam, tri, pose
     if r is None:

@@ -179,8 +179,15 @@ class MeasureConfig:
     encoder_model: bool = True
     lens_model: bool = True
     #: per-frame refinement of the four axis angles from the board in both views
-    #: (:mod:`tracker.angle_refine`); off by default until it is measured on the honest rig
-    refine_angles: bool = False
+    #: (:mod:`tracker.angle_refine`, analytic-Jacobian Gauss-Newton, a few ms per pair; on the
+    #: honest rig it lowers the tip error with the shipped calibration and with the oracle:
+    #: experiments/README.md). False: the encoder (and play-model) angles as they are.
+    refine_angles: bool = True
+    #: near a preloaded tilt's gravity balance angle (within this) the refinement fits both gear
+    #: flanks and keeps the better (:func:`tracker.angle_refine.balance_flank_alternative`; needs
+    #: the tilt's backlash in the rig file). 0 (off) by default: at booms 106.9-121.2 deg (5 deg)
+    #: it lowered the tip RMS but not flatness or parallelism (experiments/README.md)
+    balance_band_rad: float = 0.0
 
 
 @dataclass

@@ -9,7 +9,11 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "calibration"))
 import calib_synth as cs  # noqa: E402
 
-from tracker.angle_refine import angle_prior_sigma_rad, refine_pair_angles  # noqa: E402
+from tracker.angle_refine import (  # noqa: E402
+    angle_prior_sigma_rad,
+    pair_residuals_and_jacobian,
+    refine_pair_angles,
+)
 from vision.transforms import exp_so3, invert_T, make_T  # noqa: E402
 
 
@@ -44,8 +48,9 @@ def _scene(seed):
     return {c: cam for c in g}, g, true_th, enc_th, pts, T_wb
 
 
+@pytest.mark.parametrize("solver", ["gauss-newton", "scipy"])
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_refinement_recovers_the_relative_pose_of_the_two_cameras(seed):
+def test_refinement_recovers_the_relative_pose_of_the_two_cameras(seed, solver):
     """One rigid board fixes the two cameras' relative pose: the differential angle errors go
     (pan and tilt of one camera against the other); a common tilt of both cameras about their
     parallel tilt axes is a rigid motion of the whole scene, which no image shows: it stays
@@ -53,7 +58,7 @@ def test_refinement_recovers_the_relative_pose_of_the_two_cameras(seed):
     cams, g, true_th, enc_th, pts, T_wb = _scene(seed)
     sig = {c: (np.radians(0.06), np.radians(0.06)) for c in g}
     start = make_T(exp_so3([0.002, -0.001, 0.0]) @ T_wb[:3, :3], T_wb[:3, 3] + [0.003, -0.002, 0.004])
-    r = refine_pair_angles(cams, g, enc_th, pts, start, sigma_rad=sig)
+    r = refine_pair_angles(cams, g, enc_th, pts, start, sigma_rad=sig, solver=solver)
 
     def differential(th):
         e = {c: np.subtract(th[c], true_th[c]) for c in g}
@@ -75,10 +80,14 @@ def test_prior_sigma_from_the_rig_file_models():
     base = angle_prior_sigma_rad(m.pan)
     m.pan.encoder_fourier_sigma_ticks = [[0.5, 0.5]]
     m.pan.backlash_sigma_rad = np.radians(0.01)
-    assert angle_prior_sigma_rad(m.pan) > base > np.radians(0.03)
+    with_encoder = angle_prior_sigma_rad(m.pan)
+    assert with_encoder > base > np.radians(0.03)
+    m.pan.gear_fourier_sigma_ticks = [0.5, 0.5]  # the gimbal gear's once-per-turn term, where calibrated
+    assert angle_prior_sigma_rad(m.pan) > with_encoder
 
 
-def test_refinement_with_a_moving_board_needs_the_motion_compensated_centres():
+@pytest.mark.parametrize("solver", ["gauss-newton", "scipy"])
+def test_refinement_with_a_moving_board_needs_the_motion_compensated_centres(solver):
     """The cameras exposed 12 ms apart while the board moved 0.4 m/s sideways: one board pose at
     the pair time fits both views only with each camera centre shifted by -v (t_c - t_pair)
     (as the triangulation's motion compensation); without, the angles absorb the motion."""
@@ -97,7 +106,133 @@ def test_refinement_with_a_moving_board_needs_the_motion_compensated_centres():
         e = {c: np.subtract(r.angles_rad[c], true_th[c]) for c in g}
         return float(np.linalg.norm(np.degrees(e["cam0"] - e["cam1"])))
 
-    with_shift = refine_pair_angles(cams, g, true_th, pts, T_wb, sigma_rad=sig, shift_m=shift)
-    without = refine_pair_angles(cams, g, true_th, pts, T_wb, sigma_rad=sig)
+    with_shift = refine_pair_angles(cams, g, true_th, pts, T_wb, sigma_rad=sig, shift_m=shift, solver=solver)
+    without = refine_pair_angles(cams, g, true_th, pts, T_wb, sigma_rad=sig, solver=solver)
     assert err_deg(with_shift) < 0.01 and with_shift.rms_px < 0.3  # measured 0.004 deg
     assert err_deg(without) > 4 * err_deg(with_shift)  # measured 0.042 deg: the motion went into the angles
+
+
+def test_analytic_jacobian_matches_central_differences():
+    """The live solver's Jacobian (OpenCV's projection derivative through the gimbal's screw axes
+    and the board's left increment) against central differences of its own residuals, with a
+    full 12-coefficient lens and shifted (motion-compensated) camera centres."""
+    cams, g, _true, enc_th, pts, T_wb = _scene(4)
+    for cam in cams.values():
+        cam.dist = np.array([-0.08, 0.03, 4e-4, -6e-4, 0.01, 1e-3, 2e-3, 3e-3, 1e-3, -1e-3, 5e-4, 2e-4])
+    order = list(g)
+    th = np.array([enc_th[c] for c in order]).ravel()
+    shift = {"cam0": np.array([0.003, -0.001, 0.002]), "cam1": np.array([-0.002, 0.0, 0.001])}
+
+    def resid(d):
+        T = make_T(exp_so3(d[4:7]) @ T_wb[:3, :3], T_wb[:3, 3] + d[7:10])
+        return pair_residuals_and_jacobian(cams, g, order, th + d[:4], pts, T, shift)[0]
+
+    r, J = pair_residuals_and_jacobian(cams, g, order, th, pts, T_wb, shift)
+    assert J.shape == (len(r), 10) and np.all(np.isfinite(r))
+    h = 1e-6
+    J_num = np.column_stack([(resid(h * e) - resid(-h * e)) / (2 * h) for e in np.eye(10)])
+    assert np.all(np.abs(J_num).max(axis=0) > 1.0)  # every unknown moves the image
+    assert np.abs(J - J_num).max() < 1e-5 * np.abs(J_num).max(), np.abs(J - J_num).max()
+
+
+def test_live_solver_agrees_with_the_scipy_reference():
+    """Both solvers minimise the same MAP problem: the same angles to a small fraction of the
+    posterior sigma, the same residual and sigmas (the reference's soft-L1 loss also bends the
+    prior terms; the live one keeps the prior Gaussian: the two optima differ by that little)."""
+    cams, g, _true, enc_th, pts, T_wb = _scene(1)
+    sig = {c: (np.radians(0.06), np.radians(0.06)) for c in g}
+    fast = refine_pair_angles(cams, g, enc_th, pts, T_wb, sigma_rad=sig)
+    ref = refine_pair_angles(cams, g, enc_th, pts, T_wb, sigma_rad=sig, solver="scipy", max_nfev=200)
+    for c in g:
+        d = np.subtract(fast.angles_rad[c], ref.angles_rad[c])
+        assert np.all(np.abs(d) < 0.3 * np.asarray(fast.sigma_rad[c])), (c, np.degrees(d))
+        assert np.allclose(fast.sigma_rad[c], ref.sigma_rad[c], rtol=0.1)
+    assert abs(fast.rms_px - ref.rms_px) < 0.01
+    with pytest.raises(ValueError, match="solver"):
+        refine_pair_angles(cams, g, enc_th, pts, T_wb, sigma_rad=sig, solver="newton")
+
+
+def _balanced_gimbal(m, target, lever_m=0.05):
+    """``m`` with its camera centre straight above the tilt axis when aimed at ``target``: the
+    preloaded tilt at its gravity balance angle there (returns the aimed angles)."""
+    from vision.gimbal import rotation_about
+
+    for _ in range(3):  # moving the centre moves the aim a little: iterate
+        th = np.array(m.angles_from_ticks(*cs.aim_ticks(m, target)))
+        up_base = m.T_world_gimbal[:3, :3].T @ [0.0, 0.0, 1.0]
+        R_t = rotation_about(m.tilt.omega, th[1])
+        c = m.M_gimbal_cam[:3, 3] - m.tilt.q_m
+        along = (c @ m.tilt.omega) * m.tilt.omega
+        up_perp = up_base - (up_base @ m.tilt.omega) * m.tilt.omega
+        m.M_gimbal_cam[:3, 3] = m.tilt.q_m + along + R_t.T @ (lever_m * up_perp / np.linalg.norm(up_perp))
+    return np.array(m.angles_from_ticks(*cs.aim_ticks(m, target)))
+
+
+def test_balance_flank_alternative_only_near_the_balance_angle():
+    from tracker.angle_refine import balance_flank_alternative
+    from tracker.play import gravity_torque_sign
+
+    m = cs.gimbal_in_world([-1.5, -6.0, 0.0], 0.0, servo_ids=(1, 2))
+    th_bal = _balanced_gimbal(m, np.array([0.0, 0.0, 1.2]))[1]
+    b = np.radians(0.2)
+    assert balance_flank_alternative(m, th_bal, np.radians(5)) is None  # a free tilt: no preload
+    m.tilt.gravity_flank, m.tilt.backlash_rad = 1, b
+    up = np.array([0.0, 0.0, 1.0])
+    assert gravity_torque_sign(m, th_bal - 0.01, up) != gravity_torque_sign(m, th_bal + 0.01, up)
+    for d in (-np.radians(3), np.radians(3)):
+        alt = balance_flank_alternative(m, th_bal + d, np.radians(5))
+        assert alt is not None and abs(abs(alt - (th_bal + d)) - b) < 1e-12
+    assert balance_flank_alternative(m, th_bal + np.radians(8), np.radians(5)) is None
+    assert balance_flank_alternative(m, th_bal, 0.0) is None
+
+
+def test_refinement_picks_the_flank_near_the_balance_angle():
+    """cam0's preloaded tilt at its balance angle, its gear on the flank the play model did not
+    choose (one backlash, 0.2 deg, off). The board in both views fixes the two tilts' difference
+    either way, but not their common part: with the prior on the wrong flank the fit splits the
+    error between the cameras (a common tilt of b/2 is left, a rigid turn of the whole scene,
+    ~9 mm at 5 m); the two-flank fit keeps the flank whose prior agrees, and both tilts are right."""
+    from tracker.angle_refine import balance_flank_alternative, refine_measurement
+    from tracker.board import BoardModel
+
+    rng = np.random.default_rng(7)
+    cam = cs.camera()
+    g = {"cam0": cs.gimbal_in_world([-1.5, -6.0, 0.0], 0.0, servo_ids=(1, 2)),
+         "cam1": cs.gimbal_in_world([1.5, -6.0, 0.0], 0.0, servo_ids=(3, 4))}
+    target = np.array([0.0, 0.0, 1.2])
+    true_th = {"cam0": _balanced_gimbal(g["cam0"], target),
+               "cam1": np.array(g["cam1"].angles_from_ticks(*cs.aim_ticks(g["cam1"], target)))}
+    b = np.radians(0.2)
+    g["cam0"].tilt.backlash_rad = b
+    T_wb = make_T(exp_so3([np.pi / 2 + 0.2, 0.1, 0.0]), target)
+    P = _board_points(n=2, pitch=0.08, size=0.06)  # four markers, about as few as the tip board's five
+    board = BoardModel(ids=np.arange(len(P) // 4), corners_board_m=P.reshape(-1, 4, 3), tip_point_m=np.zeros(3),
+                       tracked_id=0)
+    markers = {}
+    for c, m in g.items():
+        T_cb = invert_T(m.T_world_cam(*true_th[c])) @ T_wb
+        uv = cam.project(P @ T_cb[:3, :3].T + T_cb[:3, 3]) + rng.normal(0, 0.3, (len(P), 2))
+        markers[c] = (board.ids, uv.reshape(-1, 4, 2))
+    # the play model's angle: the other flank, the one whose alternative is the truth (the flank
+    # the load holds at home, gravity_flank, is the physics's: the one that makes this consistent)
+    th_t = true_th["cam0"][1]
+    for flank in (1, -1):
+        g["cam0"].tilt.gravity_flank = flank
+        wrong = [t for t in (th_t - b, th_t + b) if abs(balance_flank_alternative(g["cam0"], t, np.radians(5)) - th_t) < 1e-12]
+        if wrong:
+            break
+    wrong = wrong[0]
+    angles = {"cam0": (true_th["cam0"][0], wrong), "cam1": tuple(true_th["cam1"])}
+    kw = dict(pair_markers=markers, angles_rad=angles, cameras={c: cam for c in g}, gimbals=g, board=board,
+              T_world_board0=T_wb)
+
+    def tilt_err_deg(r):  # both cameras' tilt errors
+        return np.degrees([r.angles_rad[c][1] - true_th[c][1] for c in ("cam0", "cam1")])
+
+    two = refine_measurement(**kw, balance_band_rad=np.radians(5))
+    one = refine_measurement(**kw, balance_band_rad=0.0)
+    assert np.all(np.abs(tilt_err_deg(two)) < 0.02), tilt_err_deg(two)
+    e_one = tilt_err_deg(one)
+    assert abs(e_one[0] - e_one[1]) < 0.02  # the difference is right without it too
+    assert abs(np.mean(e_one)) > 0.07, e_one  # the common part is not: ~ b/2 = 0.1 deg
+    assert two.cost < one.cost
