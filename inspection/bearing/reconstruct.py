@@ -10,6 +10,14 @@ Stages (each a function; :func:`reconstruct` chains them):
    = [I | s_i e]``) are merged on a voxel grid: each voxel keeps the mean position and colour of
    its points and how many pairs saw it; voxels seen by fewer than ``min_views`` pairs are
    dropped (isolated mismatches rarely repeat across pairs).
+
+Before fusion every pair drops the points it sees at grazing incidence (the angle between the
+surface normal, from its own depth map, and the viewing ray beyond ``max_incidence_deg``). Block
+matching on a surface that steep (foreshortened 3x and more within the block) is biased
+outward: on the plates' sides of a 30 deg landing the points beyond 70 deg sat +0.34 mm
+(70-80 deg) and +1.6 mm (80-90 deg) outside the true circle, against <= 0.08 mm below 70 deg,
+and as they cluster at the ends of the seen arc they pulled the circle fits (the one Table III
+run 0.63 mm off, seed 35007).
 """
 
 from __future__ import annotations
@@ -22,7 +30,7 @@ import numpy as np
 from inspection.bearing.capture import Capture
 from inspection.bearing.poses import PoseRefinement, refine_positions
 from inspection.cloud_io import Cloud
-from vision.dense_stereo import SgbmParams, match_pair, rectify_pair
+from vision.dense_stereo import DenseResult, RectifiedPair, SgbmParams, match_pair, rectify_pair
 from vision.errors import EstimationError
 from vision.transforms import make_T
 
@@ -39,6 +47,8 @@ class ReconstructionSettings:
     refine_poses: bool = True
     sgbm: SgbmParams = field(default_factory=lambda: SgbmParams(block_size=5, uniqueness_ratio=8))
     min_texture_dn: float = 2.0
+    max_incidence_deg: float = 70.0
+    normal_step_px: int = 3
 
 
 @dataclass(frozen=True)
@@ -55,6 +65,29 @@ class Reconstruction:
 def pose_of(position_m: float, rail_dir_cam: np.ndarray) -> np.ndarray:
     """T_rail_cam of the camera at a rail position (the camera translates only)."""
     return make_T(np.eye(3), position_m * np.asarray(rail_dir_cam, float))
+
+
+def incidence_deg(pair: RectifiedPair, res: DenseResult, step_px: int = 3) -> np.ndarray:
+    """Angle [deg] between each point's surface normal and its viewing ray (N,), NaN where the
+    depth map has no valid neighbours ``step_px`` away (holes, image border).
+
+    The normal is the cross product of central differences of the left rectified camera's point
+    map over ``2 step_px`` pixels (a wider stencil than SGBM's sub-pixel noise needs)."""
+    w, h = pair.size
+    u, v = np.rint(res.uv_rect_px).astype(int).T
+    z = res.depth_m
+    P = np.full((h, w, 3), np.nan)
+    P[v, u] = np.c_[(u - pair.cx_px) * z / pair.f_px, (v - pair.cy_px) * z / pair.f_px, z]
+    k = int(step_px)
+    du = np.full_like(P, np.nan)
+    dv = np.full_like(P, np.nan)
+    du[:, k:-k] = P[:, 2 * k:] - P[:, :-2 * k]
+    dv[k:-k] = P[2 * k:] - P[:-2 * k]
+    n = np.cross(du[v, u], dv[v, u])
+    p = P[v, u]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        c = np.abs(np.einsum("ij,ij->i", n, p)) / (np.linalg.norm(n, axis=1) * np.linalg.norm(p, axis=1))
+    return np.degrees(np.arccos(np.clip(c, 0.0, 1.0)))
 
 
 def fuse_voxels(points: list[np.ndarray], colours: list[np.ndarray], voxel_m: float, min_views: int) -> Cloud:
@@ -113,9 +146,10 @@ def reconstruct(capture: Capture, settings: ReconstructionSettings = Reconstruct
         res = match_pair(pr, capture.images[i], capture.images[j], depth_min_m=settings.depth_min_m,
                          depth_max_m=settings.depth_max_m, params=settings.sgbm,
                          min_texture=settings.min_texture_dn)
-        pts.append(res.p_world_m)
-        cols.append(res.colour)
-        counts.append(len(res.p_world_m))
+        keep = ~(incidence_deg(pr, res, settings.normal_step_px) > settings.max_incidence_deg)
+        pts.append(res.p_world_m[keep])
+        cols.append(res.colour[keep])
+        counts.append(int(keep.sum()))
     sec["stereo_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     cloud = fuse_voxels(pts, cols, settings.voxel_m, settings.min_views)
