@@ -81,6 +81,31 @@ def fov_width_m(distance_m: float, sensor_width_px: int, fx_px: float) -> float:
     return float(distance_m) * sensor_width_px / fx_px
 
 
+def seen_arc_deg(travel_m: float, distance_m: float, radius_m: float, half_fov_rad: float,
+                 max_incidence_deg: float = 90.0, n_positions: int = 101) -> float:
+    """Half-width [deg, from the front] of a vertical cylinder's side that a camera sweeping
+    ``travel_m`` parallel to it, ``distance_m`` from its front, sees: the points in front of the
+    limb, inside the horizontal half field of view, at incidence <= ``max_incidence_deg`` from
+    at least one position (top view, camera centred on the cylinder).
+
+    This is what the seed's FOV extension buys (section II: the cascaded actuator's cloud "is
+    closer to a semicircle curvature"): ``W_max = L_max + W_w`` lets the camera see round the sides.
+    """
+    if not (travel_m >= 0 and distance_m > 0 and radius_m > 0 and 0 < half_fov_rad < np.pi / 2):
+        raise InputError(f"seen_arc_deg: bad geometry (travel {travel_m}, distance {distance_m}, "
+                         f"radius {radius_m}, half FOV {half_fov_rad})")
+    th = np.radians(np.arange(0.0, 180.0, 0.1))
+    p = np.c_[np.sin(th), -np.cos(th)] * radius_m
+    seen = np.zeros(len(th), bool)
+    for c in np.linspace(-travel_m / 2, travel_m / 2, n_positions):
+        v = np.array([c, -(radius_m + distance_m)]) - p
+        v /= np.linalg.norm(v, axis=1)[:, None]
+        cos_inc = np.einsum("ij,ij->i", p / radius_m, v)
+        off_axis = np.abs(np.arctan2(-v[:, 0], -v[:, 1]))
+        seen |= (cos_inc > np.cos(np.radians(max_incidence_deg))) & (off_axis < half_fov_rad)
+    return float(np.degrees(th[seen].max())) if seen.any() else 0.0
+
+
 def drive_force_n(m_pinions_kg, m_racks_kg, mu_s: float, theta_rad: float) -> float:
     """Eq 7: force on the base pinion, ``mu_s g / cos(theta) [sum_{i>=2}(m_p + m_r) + m_p(1)]`` [N].
 

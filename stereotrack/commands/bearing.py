@@ -106,8 +106,10 @@ def _plan(args) -> int:
         capture_steps,
         fov_width_m,
         seed_torque_check,
+        seen_arc_deg,
     )
     from hardware.sim.bearing_rig import imx185_m12
+    from hardware.sim.bearing_scene import BearingGeometry
 
     cam = imx185_m12(args.binning)
     act = CascadedActuator(n_tiers=args.tiers, travel_m=0.255 * args.tiers)
@@ -116,13 +118,20 @@ def _plan(args) -> int:
     steps = capture_steps(act, w_w, args.overlap)
     cam_pos = act.camera_position_m(steps)
     tq = seed_torque_check()
+    half_fov = float(np.arctan(cam.image_size[0] / 2 / cam.fx))
+    r_b = BearingGeometry().base_radius_m
+    arc = {"any_incidence": seen_arc_deg(act.travel_m, args.distance_m, r_b, half_fov),
+           "within_70deg_incidence": seen_arc_deg(act.travel_m, args.distance_m, r_b, half_fov, 70.0)}
     obj = {"n_tiers": args.tiers, "travel_m": act.travel_m, "fov_width_m": w_w, "coverage_m": act.coverage_m(w_w),
            "b_base_m": b, "camera_step_m": float(np.diff(cam_pos).mean()), "images": len(steps),
-           "steps": steps.tolist(), "camera_positions_m": cam_pos.tolist(), "torque": tq}
+           "steps": steps.tolist(), "camera_positions_m": cam_pos.tolist(), "torque": tq,
+           "base_plate_seen_half_arc_deg": arc}
     text = (f"{args.tiers}-tier actuator, travel L_max {act.travel_m * 1e3:.0f} mm, W_w {w_w * 1e3:.1f} mm at "
             f"{args.distance_m * 1e3:.0f} mm, W_max {act.coverage_m(w_w) * 1e3:.0f} mm\n"
             f"eq 10: b_base = {b * 1e3:.2f} mm (camera step {obj['camera_step_m'] * 1e3:.2f} mm) for "
             f"{args.overlap:.0%} overlap -> {len(steps)} images at steps {steps.tolist()}\n"
+            f"base plate (r {r_b * 1e3:.0f} mm) seen to +-{arc['any_incidence']:.1f} deg from its front "
+            f"(+-{arc['within_70deg_incidence']:.1f} deg within the reconstruction's 70 deg incidence limit)\n"
             f"eq 9 (seed inputs, 0.167 kg, safety 2.25): tau_m >= {tq['eq9_torque_nm']:.5f} N m; the seed prints "
             f"{tq['printed_torque_nm']} N m, which needs {tq['mass_implied_by_printed_kg']:.3f} kg")
     return _out(args, obj, text)

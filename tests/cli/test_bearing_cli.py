@@ -29,6 +29,8 @@ def test_plan_json(capsys):
     assert d["camera_step_m"] <= 3 * d["b_base_m"] + 1e-9
     assert d["torque"]["eq9_torque_nm"] == pytest.approx(0.011985, abs=2e-6)
     assert d["torque"]["printed_torque_nm"] == 0.01028
+    arc = d["base_plate_seen_half_arc_deg"]
+    assert 90 < arc["any_incidence"] < 100 and arc["within_70deg_incidence"] < arc["any_incidence"]
 
 
 def test_measure_labelled_clouds(tmp_path, capsys):

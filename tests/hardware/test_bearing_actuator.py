@@ -13,6 +13,7 @@ from hardware.bearing_actuator import (
     pinion_displacement_m,
     rack_displacement_m,
     seed_torque_check,
+    seen_arc_deg,
 )
 from vision.errors import InputError
 
@@ -69,3 +70,20 @@ def test_capture_plan_covers_travel_with_overlap():
     single = CascadedActuator(n_tiers=1, travel_m=0.255)
     assert len(capture_steps(single, 0.14, 0.8)) < len(steps)
     assert act.coverage_m(0.184) == pytest.approx(0.694)
+
+
+def test_seen_arc_hand_cases():
+    # A fixed camera (no travel) sees a cylinder up to its limb, acos(r / (r + D)) from the front,
+    # when the field of view is wide enough.
+    r, D = 0.21, 0.09
+    assert seen_arc_deg(0.0, D, r, np.deg2rad(80)) == pytest.approx(np.degrees(np.arccos(r / (r + D))), abs=0.15)
+    # A point at azimuth a seen from the front camera: incidence a + atan(r sin a / (r + D - r cos a)).
+    a = np.radians(30.0)
+    inc = np.degrees(a + np.arctan(r * np.sin(a) / (r + D - r * np.cos(a))))
+    assert seen_arc_deg(0.0, D, r, np.deg2rad(80), max_incidence_deg=inc) == pytest.approx(30.0, abs=0.15)
+    # The travel buys arc: the seed's 510 mm two-tier sweep sees nearly a semicircle, the 255 mm
+    # single tier of the same folded length far less.
+    two, one = (seen_arc_deg(t, D, r, np.pi / 4) for t in (0.510, 0.255))
+    assert two > 95 > 80 > one > 70
+    with pytest.raises(InputError, match="seen_arc_deg"):
+        seen_arc_deg(0.5, -0.1, r, np.pi / 4)
