@@ -10,8 +10,13 @@ Two routes, both timed from the images in memory to an evaluated cloud:
 * ``known``: the nominal poses given to COLMAP, ``triangulate_points`` only (no pose
   estimation).
 
-Matching is COLMAP's sequential matcher over the station-major image order (the same camera
-at the next stations and the neighbouring cameras), ``overlap`` images ahead. COLMAP's dense
+Every COLMAP option is its default except: the calibrated intrinsics are given and kept fixed
+(ours uses them as known too), ``num_threads`` = 2 (the machine's cores) and the pairing.
+Matching is COLMAP's sequential matcher over the station-major image order, ``overlap`` = 14
+images ahead: every camera of the same and the next two stations (1-2 cm along-rail baselines;
+exhaustive matching of 217 images would be 23,436 pairs). COLMAP's CPU SIFT upsamples the
+first octave (``first_octave`` = -1): on a 1600 x 1200 image that is ~5 s of one core and
+13-16k features; ``first_octave`` = 0 would be ~3.5x faster (measured on two images). COLMAP's dense
 stage (PatchMatch) needs CUDA, so on this CPU machine its cloud is the sparse one: the
 comparison states that (GT-EX, the completeness, is poor by construction).
 
@@ -60,17 +65,19 @@ def _points(rec) -> np.ndarray:
     return np.array(pts, dtype=float).reshape(-1, 3)
 
 
-def run(images: np.ndarray, T_world_cam: np.ndarray, camera, routes=("known", "sfm"), overlap: int = 21,
-        max_features: int = 8192, workdir: str | None = None) -> dict:
+def run(images: np.ndarray, T_world_cam: np.ndarray, camera, routes=("known", "sfm"), overlap: int = 14,
+        max_features: int = 8192, num_threads: int = 2, workdir: str | None = None, report=None) -> dict:
     """Run the requested pycolmap routes; per route the seconds of each stage and the cloud.
 
     ``T_world_cam`` (n_stations, n_cameras, 4, 4): the nominal poses (``known`` uses them as
-    COLMAP's poses, ``sfm`` only to put its cloud in metres in the bench frame)."""
+    COLMAP's poses, ``sfm`` only to put its cloud in metres in the bench frame). ``report(dict)``
+    is called after every stage with the figures so far (a long run leaves them behind)."""
     import pycolmap
 
     tmp = tempfile.TemporaryDirectory(dir=workdir)
     root = Path(tmp.name)
-    out: dict = {"pycolmap_version": pycolmap.__version__, "overlap": overlap, "max_features": max_features}
+    out: dict = {"pycolmap_version": pycolmap.__version__, "overlap": overlap, "max_features": max_features,
+                 "num_threads": num_threads, "image_size": list(images.shape[2:4][::-1])}
     t0 = time.perf_counter()
     names = _write_images(images, root / "images")
     out["write_images_s"] = time.perf_counter() - t0
@@ -80,32 +87,38 @@ def run(images: np.ndarray, T_world_cam: np.ndarray, camera, routes=("known", "s
     reader.camera_params = _camera_params(camera)
     ext = pycolmap.FeatureExtractionOptions()
     ext.sift.max_num_features = max_features
+    ext.num_threads = num_threads
+    out["sift_options"] = str(ext.sift)
     t0 = time.perf_counter()
     pycolmap.extract_features(db, root / "images", image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
                               reader_options=reader, extraction_options=ext, device=pycolmap.Device.cpu)
     out["extract_s"] = time.perf_counter() - t0
+    report and report(out)
     pairing = pycolmap.SequentialPairingOptions()
     pairing.overlap = overlap
     pairing.quadratic_overlap = False
+    pairing.num_threads = num_threads
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = num_threads
     t0 = time.perf_counter()
-    pycolmap.match_sequential(db, pairing_options=pairing, device=pycolmap.Device.cpu)
+    pycolmap.match_sequential(db, pairing_options=pairing, matching_options=matching, device=pycolmap.Device.cpu)
     out["match_s"] = time.perf_counter() - t0
+    with pycolmap.Database.open(db) as d:
+        out["image_pairs_matched"], out["image_pairs_verified"] = d.num_matched_image_pairs(), d.num_verified_image_pairs()
+    report and report(out)
     poses = {n: T_world_cam[i, j] for n, (i, j) in zip(names, np.ndindex(*T_world_cam.shape[:2]), strict=True)}
     if "known" in routes:
         t0 = time.perf_counter()
         rec = _known_pose_reconstruction(db, poses)
         (root / "known").mkdir()
-        rec = pycolmap.triangulate_points(rec, db, root / "images", root / "known")
+        rec = pycolmap.triangulate_points(rec, db, root / "images", root / "known", options=_pipeline_options(num_threads))
         out["known"] = {"triangulate_s": time.perf_counter() - t0, "points_m": _points(rec),
                         "registered_images": rec.num_reg_images()}
+        report and report(out)
     if "sfm" in routes:
         t0 = time.perf_counter()
         (root / "sfm").mkdir()
-        opts = pycolmap.IncrementalPipelineOptions()
-        opts.ba_refine_focal_length = False
-        opts.ba_refine_principal_point = False
-        opts.ba_refine_extra_params = False
-        maps = pycolmap.incremental_mapping(db, root / "images", root / "sfm", options=opts)
+        maps = pycolmap.incremental_mapping(db, root / "images", root / "sfm", options=_pipeline_options(num_threads))
         t_map = time.perf_counter() - t0
         r = {"mapping_s": t_map, "models": len(maps)}
         if maps:
@@ -117,6 +130,22 @@ def run(images: np.ndarray, T_world_cam: np.ndarray, camera, routes=("known", "s
         out["sfm"] = r
     tmp.cleanup()
     return out
+
+
+def _pipeline_options(num_threads: int):
+    """COLMAP's incremental pipeline defaults, except: the calibrated intrinsics stay fixed
+    (ours uses them as known too) and ``num_threads`` threads."""
+    import pycolmap
+
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.ba_refine_focal_length = False
+    opts.ba_refine_principal_point = False
+    opts.ba_refine_extra_params = False
+    opts.mapper.abs_pose_refine_focal_length = False
+    opts.mapper.abs_pose_refine_extra_params = False
+    opts.num_threads = num_threads
+    opts.mapper.num_threads = num_threads
+    return opts
 
 
 def _known_pose_reconstruction(db_path: Path, poses: dict):

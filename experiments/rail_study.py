@@ -14,6 +14,7 @@ from __future__ import annotations
 import functools
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -96,11 +97,12 @@ def _in_sight(bench: Bench, T_world_cam_station0: np.ndarray) -> np.ndarray:
 
 
 def run_group(ds: RailDataset, bench: Bench, *, progress: bool = False, workers: int = 0,
-              scheduler: str | None = None, picture: str | None = None) -> dict:
+              scheduler: str | None = None, picture: str | None = None, refine_poses: bool = False) -> dict:
     """Reconstruct one configuration from its images and score it against the truth."""
     t0 = time.perf_counter()
     res = reconstruct_rail(ds.images, ds.T_world_cam_nominal, ds.config, bench.rig, bench.scene.section,
-                           RAIL_LENGTH_M, progress=progress, workers=workers, scheduler=scheduler)
+                           RAIL_LENGTH_M, progress=progress, workers=workers, scheduler=scheduler,
+                           refine_poses=refine_poses)
     t_rec = time.perf_counter() - t0
     row = {"label": ds.config.label, "success": res.coverage.success, "reason": res.coverage.reason,
            "points": len(res.cloud), "images": int(ds.images.shape[0] * ds.images.shape[1]),
@@ -118,11 +120,13 @@ def run_group(ds: RailDataset, bench: Bench, *, progress: bool = False, workers:
             error_picture(ev["_ex_points"], ev["_ex_gt"].signed_m, picture, f"EX-GT {ds.config.label}", vmax_m=1e-3)
     row["seconds"] = time.perf_counter() - t0
     row["_cloud"] = res.cloud
+    row["_pose_adjustment"] = res.pose_adjustment
     return row
 
 
 def sweep(groups=tuple(range(1, 16)), speeds=(0.02, 0.04), out=None, progress: bool = True,
-          workers: int = 0, scheduler: str | None = None, rig: ArchRig | None = None) -> dict:
+          workers: int = 0, scheduler: str | None = None, rig: ArchRig | None = None,
+          refine_poses: bool = False) -> dict:
     """All requested groups and speeds: one row each (the CLI's ``rail sweep``)."""
     from pathlib import Path
 
@@ -146,11 +150,13 @@ def sweep(groups=tuple(range(1, 16)), speeds=(0.02, 0.04), out=None, progress: b
             ds = subset(ds_all, parse_label(TABLE1[g]))
             tag = f"group{g:02d}" + (f"_{speed:g}ms" if speed else "")
             pic = str(out / f"{tag}_ex_gt.png") if out else None
-            row = run_group(ds, bench, progress=progress, workers=workers, scheduler=scheduler, picture=pic)
+            row = run_group(ds, bench, progress=progress, workers=workers, scheduler=scheduler, picture=pic,
+                            refine_poses=refine_poses)
             row.update(group=g, speed_m_s=speed, seed=_seed_row(g, speed))
             if out and len(row["_cloud"]):
                 write_cloud(out / f"{tag}.ply", row["_cloud"])
             row.pop("_cloud")
+            row.pop("_pose_adjustment")
             rows.append(row)
             if out:  # after every row, so a long sweep leaves its finished rows behind
                 write_tables(rows, out)
@@ -213,10 +219,14 @@ def write_tables(rows: list[dict], out) -> None:
 
 
 def bench_217(progress: bool = True, workers: int = 0, scheduler: str | None = None, colmap: bool = True,
-              colmap_routes=("known", "sfm"), stations: int | None = None) -> dict:
+              colmap_routes=("known", "sfm"), stations: int | None = None, partial=None) -> dict:
     """Group 10's 217 images to an evaluated cloud, timed (rendering not counted), and, on
     the same images in the same run, the pycolmap route (``experiments.rail_colmap``) when
-    pycolmap is installed. ``stations`` keeps the first n stations (a smaller run)."""
+    pycolmap is installed. ``stations`` keeps the first n stations (a smaller run). ``partial``:
+    a JSON file rewritten after every stage with the figures so far."""
+    import json
+    import os
+
     from experiments import rail_colmap
     from inspection.rail.reconstruct import in_volume, params_for_section
 
@@ -232,16 +242,26 @@ def bench_217(progress: bool = True, workers: int = 0, scheduler: str | None = N
                          ds.stations_x_m[:stations])
     row = run_group(ds, bench, progress=progress, workers=workers, scheduler=scheduler)
     row.pop("_cloud")
+    row.pop("_pose_adjustment")
     ours_s = row["seconds"]
     out = {"images": row["images"], "simulate_s": t_sim, "reconstruct_s": row["reconstruct_s"],
            "images_to_evaluated_cloud_s": ours_s, "ex_gt_mean_mm": row.get("ex_gt_mean_mm"),
            "gt_ex_mean_mm": row.get("gt_ex_mean_mm"), "points": row["points"],
-           "stages_s": row["summary"]["seconds"]}
+           "stages_s": row["summary"]["seconds"], "load_average_after_ours": list(os.getloadavg())}
+
+    def report(cm: dict) -> None:
+        if partial:
+            done = {k: (v if not isinstance(v, dict) else {a: b for a, b in v.items() if a != "points_m"})
+                    for k, v in cm.items()}
+            Path(partial).write_text(json.dumps({**out, "pycolmap_so_far": done,
+                                                 "load_average": list(os.getloadavg())}, indent=1, default=float))
+
+    report({})
     why = rail_colmap.available() if colmap else "not requested"
     if why:
         out["pycolmap"] = f"not run: {why}"
         return out
-    cm = rail_colmap.run(ds.images, ds.T_world_cam_nominal, rig.camera, routes=colmap_routes)
+    cm = rail_colmap.run(ds.images, ds.T_world_cam_nominal, rig.camera, routes=colmap_routes, report=report)
     shared = cm["write_images_s"] + cm["extract_s"] + cm["match_s"]
     params = params_for_section(bench.scene.section)
     rep = {k: v for k, v in cm.items() if not isinstance(v, dict)}

@@ -7,6 +7,10 @@ camera refinement, coverage verdict.
    feature matches between two of its stations (``refine.travel_direction``): this fixes the
    pitch and yaw of the mounting, which decide the rectification;
 2. the rectified dense stereo of the planned pairs with these poses;
+   (``refine_poses=True``) instead: the bundle adjustment of the CNC stations and the arch
+   mountings from feature tracks with the rig file's error magnitudes as priors
+   (``tracks.feature_tracks``, ``bundle.adjust_poses``), for a CNC or arch less precise than
+   the dense stereo needs;
 3. (``refine=True``) the multi-view adjustment of each camera's roll about the rail axis and
    its shift across the rail, from the overlap of the cameras' clouds, with the rig file's
    tolerances as priors (``refine.refine_cameras``), applied to the points;
@@ -23,6 +27,7 @@ import numpy as np
 from hardware.rail_arch import ArchConfig, ArchRig
 from hardware.rail_profile import RailSection
 from inspection.cloud_io import Cloud
+from inspection.rail.bundle import PoseAdjustment, PosePriors, adjust_poses
 from inspection.rail.coverage import Coverage, coverage_report
 from inspection.rail.reconstruct import (
     PairCloud,
@@ -39,6 +44,7 @@ from inspection.rail.refine import (
     rotation_from_travel,
     travel_direction,
 )
+from inspection.rail.tracks import feature_tracks
 from vision.errors import EstimationError
 
 
@@ -52,6 +58,7 @@ class RailReconstruction:
     refinement: Refinement | None
     pairs: list[PairCloud]
     seconds: dict
+    pose_adjustment: PoseAdjustment | None = None
 
     def summary(self) -> dict:
         r = self.refinement
@@ -64,6 +71,7 @@ class RailReconstruction:
                 "iterations": r.iterations,
                 "rotation_deg": [float(np.rad2deg(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))) for R in r.rotation],
                 "shift_mm": (r.shift_m * 1e3).tolist()},
+            "pose_adjustment": None if self.pose_adjustment is None else self.pose_adjustment.summary(),
             "seconds": self.seconds,
         }
 
@@ -103,8 +111,8 @@ def _corrected(pc: PairCloud, ref: Refinement, poses: np.ndarray) -> PairCloud:
 
 def reconstruct_rail(images: np.ndarray, T_world_cam: np.ndarray, config: ArchConfig, rig: ArchRig,
                      section: RailSection, length_m: float, *, params: ReconParams | None = None,
-                     refine: bool = True, workers: int = 0, scheduler: str | None = None,
-                     progress: bool = True) -> RailReconstruction:
+                     refine: bool = True, refine_poses: bool = False, workers: int = 0,
+                     scheduler: str | None = None, progress: bool = True) -> RailReconstruction:
     """Reconstruct one configuration.
 
     Parameters
@@ -113,6 +121,7 @@ def reconstruct_rail(images: np.ndarray, T_world_cam: np.ndarray, config: ArchCo
     T_world_cam : (n_stations, n_cameras, 4, 4) nominal poses (``rail_arch.nominal_poses``).
     config, rig : the arch configuration and rig file (camera model, tolerances).
     section, length_m : the nominal rail on the bed (measurement volume, coverage reference).
+    refine_poses : bundle-adjust the stations and mountings from feature tracks (step 1).
     """
     params = params or params_for_section(section)
     n_st, n_cam = images.shape[:2]
@@ -124,9 +133,13 @@ def reconstruct_rail(images: np.ndarray, T_world_cam: np.ndarray, config: ArchCo
     secs: dict = {}
     pairs = plan_pairs(config, n_st, params)
     poses = T_world_cam
-    ref = None
+    ref = adj = None
     t0 = time.perf_counter()
-    if refine:
+    if refine_poses:
+        adj = refine_pose_bundle(images, T_world_cam, config, rig, workers, scheduler)
+        poses = adj.T_world_cam
+        secs["pose_adjustment_s"] = time.perf_counter() - t0
+    elif refine:
         poses = correct_rotations(images, T_world_cam, config, rig.camera, params)
         secs["travel_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
@@ -154,4 +167,19 @@ def reconstruct_rail(images: np.ndarray, T_world_cam: np.ndarray, config: ArchCo
     cov = coverage_report(cloud.points_m, section, poses[0], config.angles_deg, length_m,
                           raw_points_m=raw.astype(float), min_support=params.min_support)
     secs["coverage_s"] = time.perf_counter() - t0
-    return RailReconstruction(cloud, support, cov, ref, pcs, secs)
+    return RailReconstruction(cloud, support, cov, ref, pcs, secs, adj)
+
+
+def refine_pose_bundle(images: np.ndarray, T_world_cam: np.ndarray, config: ArchConfig, rig: ArchRig,
+                       workers: int = 0, scheduler: str | None = None) -> PoseAdjustment:
+    """Feature tracks over all views, then the station/mounting bundle adjustment."""
+    from functools import partial
+
+    from inspection.fanout import map_tasks
+
+    mapper = partial(map_tasks, workers=workers, scheduler=scheduler, progress=False)
+    tr = feature_tracks(images, T_world_cam, config, rig.camera, mapper=mapper)
+    if tr.n_tracks < 50:
+        raise EstimationError(f"{config.label}: only {tr.n_tracks} feature tracks; too few to adjust the poses")
+    x0 = T_world_cam[0, 0, 0, 3]
+    return adjust_poses(tr, T_world_cam, rig.arch_centre(x0), PosePriors.from_errors(rig.errors), rig.camera.fx)

@@ -15,6 +15,11 @@ def register(sub, group) -> None:
     def common(p):
         p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
+    def refine_poses(p):
+        p.add_argument("--refine-poses", action="store_true",
+                       help="bundle-adjust the CNC stations and arch mountings from feature tracks, with the rig file's "
+                       "errors as priors (for an imprecise CNC or arch; off by default: no gain on the shipped rig)")
+
     def dask(p):
         p.add_argument("--workers", type=int, default=0, help="0 = in-process (default); N = a local Dask cluster of N processes")
         p.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="a running Dask scheduler (overrides --workers)")
@@ -44,6 +49,7 @@ def register(sub, group) -> None:
     p.add_argument("dataset", metavar="DIR")
     p.add_argument("--out", metavar="DIR", help="output directory (default DATASET/recon)")
     p.add_argument("--no-refine", action="store_true", help="use the nominal poses as they are")
+    refine_poses(p)
     common(p)
     dask(p)
     p.set_defaults(func=run_reconstruct)
@@ -67,9 +73,21 @@ def register(sub, group) -> None:
     p.add_argument("--groups", default="1-15", help="e.g. 1-15 or 8,10,12 (default 1-15)")
     p.add_argument("--speeds", default="0.02,0.04", help="Table 5 speeds [m/s]; 'none' to skip")
     p.add_argument("--out", default="rail_sweep", metavar="DIR")
+    p.add_argument("--rig", metavar="YAML", help="arch rig file (default: hardware/rail_arch.yaml)")
+    refine_poses(p)
     common(p)
     dask(p)
     p.set_defaults(func=run_sweep)
+
+    p = g.add_parser("refine", help="a group without and with --refine-poses, per rig file, scored against the truth",
+                     description="Simulate one Table 1 group per rig file (images cached in --out), reconstruct it "
+                     "without and with the pose bundle adjustment; EX-GT / GT-EX and the camera-centre error.")
+    p.add_argument("--rig", action="append", metavar="YAML",
+                   help="rig file (repeatable; default: hardware/rail_arch.yaml and hardware/rail_arch_imprecise_cnc.yaml)")
+    p.add_argument("--group", type=int, default=10, help="Table 1 group (default 10)")
+    p.add_argument("--out", metavar="DIR", help="cache the simulated images here")
+    common(p)
+    p.set_defaults(func=run_refine)
 
     p = g.add_parser("bench", help="217 images (group 10) to an evaluated cloud, timed",
                      description="Simulate group 10 (7 cameras x 31 stations), then time images -> evaluated cloud, "
@@ -77,6 +95,7 @@ def register(sub, group) -> None:
                      "on the same images.")
     p.add_argument("--no-colmap", action="store_true", help="skip the pycolmap comparison")
     p.add_argument("--stations", type=int, default=None, help="use only the first N stations (a smaller run)")
+    p.add_argument("--partial", metavar="FILE", help="rewrite FILE (JSON) after every stage with the figures so far")
     common(p)
     dask(p)
     p.set_defaults(func=run_bench)
@@ -179,8 +198,8 @@ def run_reconstruct(args) -> int:
 
     data = read_dataset(args.dataset)
     res = reconstruct_rail(data.images, data.T_world_cam, data.config, data.rig, data.section, data.length_m,
-                           refine=not args.no_refine, workers=args.workers, scheduler=args.scheduler,
-                           progress=not args.json)
+                           refine=not args.no_refine, refine_poses=args.refine_poses, workers=args.workers,
+                           scheduler=args.scheduler, progress=not args.json)
     out = Path(args.out) if args.out else Path(args.dataset) / "recon"
     out.mkdir(parents=True, exist_ok=True)
     summary = res.summary()
@@ -246,7 +265,11 @@ def run_sweep(args) -> int:
     if bad:
         raise InputError(f"--groups: {bad[0]} is not a group of Table 1 (1-15)")
     speeds = [] if args.speeds.strip().lower() == "none" else [float(v) for v in args.speeds.split(",") if v.strip()]
-    res = sweep(groups, speeds, args.out, progress=not args.json, workers=args.workers, scheduler=args.scheduler)
+    from hardware.rail_arch import load_arch_rig
+
+    rig = load_arch_rig(args.rig) if args.rig else None
+    res = sweep(groups, speeds, args.out, progress=not args.json, workers=args.workers, scheduler=args.scheduler,
+                rig=rig, refine_poses=args.refine_poses)
     keys = ("group", "label", "speed_m_s", "success", "reason", "ex_gt_mean_mm", "ex_gt_std_mm", "gt_ex_mean_mm",
             "gt_ex_std_mm", "gt_ex_visible_mean_mm", "points", "seconds", "coverage", "visible", "coverage_visible",
             "out_of_sight", "seed")
@@ -258,6 +281,28 @@ def run_sweep(args) -> int:
     return 0
 
 
+def run_refine(args) -> int:
+    from experiments.rail_refine import refine_study
+    from hardware.rail_arch import DEFAULT_ARCH_FILE, TABLE1
+    from stereotrack.cli import print_json
+
+    if args.group not in TABLE1:
+        raise InputError(f"--group {args.group}: Table 1 has groups 1-15")
+    rigs = args.rig or [DEFAULT_ARCH_FILE, DEFAULT_ARCH_FILE.with_name("rail_arch_imprecise_cnc.yaml")]
+    for r in rigs:
+        if not Path(r).is_file():
+            raise InputError(f"--rig {r}: no such file")
+    res = refine_study(rigs, args.group, args.out, progress=not args.json)
+    if args.json:
+        print_json(res)
+    else:
+        for r in res["rows"]:
+            print(f"{Path(r['rig']).name} refine_poses={r['refine_poses']}: EX-GT {r['ex_gt_mean_mm']:.3f} mm, "
+                  f"GT-EX {r['gt_ex_mean_mm']:.3f} mm, camera centres {r['centre_error_um']:.0f} um "
+                  f"(nominal {r['centre_error_nominal_um']:.0f} um), {r['seconds']:.0f} s")
+    return 0
+
+
 def run_bench(args) -> int:
     import os
 
@@ -266,7 +311,7 @@ def run_bench(args) -> int:
 
     load0 = list(os.getloadavg())
     res = bench_217(progress=not args.json, workers=args.workers, scheduler=args.scheduler,
-                    colmap=not args.no_colmap, stations=args.stations)
+                    colmap=not args.no_colmap, stations=args.stations, partial=args.partial)
     res["load_average_start"], res["load_average_end"] = load0, list(os.getloadavg())
     if args.json:
         print_json(res)
