@@ -45,8 +45,9 @@ def _dataset(rig, rig_file: Path, group: int, bench: Bench, out: Path | None, pr
     return ds
 
 
-def refine_study(rig_files, group: int = 10, out=None, progress: bool = True, workers: int = 0) -> dict:
-    """One row per (rig file, refine_poses) with the cloud and pose scores."""
+def refine_study(rig_files, group: int = 10, out=None, progress: bool = True, workers: int = 0,
+                 modes=(False, True)) -> dict:
+    """One row per (rig file, refine_poses in ``modes``) with the cloud and pose scores."""
     out = Path(out) if out else None
     rows = []
     for f in rig_files:
@@ -54,7 +55,7 @@ def refine_study(rig_files, group: int = 10, out=None, progress: bool = True, wo
         rig = load_arch_rig(f)
         bench = Bench(rig)
         ds = _dataset(rig, f, group, bench, out, progress, workers)
-        for rp in (False, True):
+        for rp in modes:
             row = run_group(ds, bench, progress=progress, workers=workers, refine_poses=rp)
             row.pop("_cloud")
             adj = row.pop("_pose_adjustment")
@@ -69,7 +70,7 @@ def refine_study(rig_files, group: int = 10, out=None, progress: bool = True, wo
                  "pose_adjustment": adj.summary() if adj is not None else None}
             rows.append(r)
             if out:  # after every row: a long study leaves its finished rows behind
-                (out / "rail_refine.json").write_text(json.dumps({"rows": rows}, indent=1, default=float))
+                (out / f"rail_refine{'' if len(modes) == 2 else '_refined'}.json").write_text(json.dumps({"rows": rows}, indent=1, default=float))
             if progress:
                 print(f"{f.name} refine_poses={rp}: EX-GT {r['ex_gt_mean_mm']:.3f} GT-EX {r['gt_ex_mean_mm']:.3f} mm, "
                       f"centres {r['centre_error_um']:.0f} um (nominal {r['centre_error_nominal_um']:.0f}), "

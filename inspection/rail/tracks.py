@@ -11,7 +11,8 @@ SIFT (OpenCV) on every view, reduced ``downscale`` times (the rendered rail text
 with Lowe's ratio test and a RANSAC fundamental matrix on undistorted pixels (model-free: the
 nominal poses may be off by the error the adjustment is there to find). The matches are joined
 into tracks (connected components of the match graph); a track that meets one view twice is
-dropped. Every track is triangulated with the nominal poses (least-squares ray intersection),
+dropped, and at most ``max_tracks`` of the longest are kept (the adjustment's cost grows with
+the observations; 6000 tracks of group 10 leave ~700 observations per station). Every track is triangulated with the nominal poses (least-squares ray intersection),
 and observations beyond ``max_reprojection_px`` of it are dropped.
 
 Units: m; observations are undistorted normalised image coordinates.
@@ -96,7 +97,7 @@ def triangulate(rays_world: np.ndarray, centres_m: np.ndarray, point: np.ndarray
 
 def feature_tracks(images: np.ndarray, T_world_cam: np.ndarray, config: ArchConfig, camera, *,
                    n_features: int = 1500, downscale: int = 2, ratio: float = 0.8, ransac_px: float = 1.5,
-                   min_matches: int = 30, max_reprojection_px: float = 8.0, max_tracks: int = 40_000,
+                   min_matches: int = 30, max_reprojection_px: float = 8.0, max_tracks: int = 6000,
                    seed: int = 0, mapper=None) -> Tracks:
     """Tracks over all views of one configuration; ``images`` (n_stations, n_cameras, H, W).
 
@@ -132,8 +133,8 @@ def feature_tracks(images: np.ndarray, T_world_cam: np.ndarray, config: ArchConf
     bad[dup[0][dup[1] > 1] // len(xy)] = True
     good = np.flatnonzero((size >= 2) & ~bad)
     rng = np.random.default_rng(seed)
-    if len(good) > max_tracks:
-        good = np.sort(rng.choice(good, max_tracks, replace=False))
+    if len(good) > max_tracks:  # the longest tracks (most constraints per unknown point), ties at random
+        good = np.sort(good[np.argsort(-(size[good] + rng.random(len(good))))[:max_tracks]])
     remap = np.full(len(size), -1)
     remap[good] = np.arange(len(good))
     nodes = np.flatnonzero(remap[label] >= 0)

@@ -86,6 +86,7 @@ def register(sub, group) -> None:
                    help="rig file (repeatable; default: hardware/rail_arch.yaml and hardware/rail_arch_imprecise_cnc.yaml)")
     p.add_argument("--group", type=int, default=10, help="Table 1 group (default 10)")
     p.add_argument("--out", metavar="DIR", help="cache the simulated images here")
+    p.add_argument("--refined-only", action="store_true", help="only the run with --refine-poses")
     common(p)
     p.set_defaults(func=run_refine)
 
@@ -292,7 +293,8 @@ def run_refine(args) -> int:
     for r in rigs:
         if not Path(r).is_file():
             raise InputError(f"--rig {r}: no such file")
-    res = refine_study(rigs, args.group, args.out, progress=not args.json)
+    res = refine_study(rigs, args.group, args.out, progress=not args.json,
+                       modes=(True,) if args.refined_only else (False, True))
     if args.json:
         print_json(res)
     else:

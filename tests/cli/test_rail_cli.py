@@ -43,6 +43,10 @@ def test_bad_input_is_one_line(tmp_path):
     assert r.returncode == 2 and "Y says 4 cameras but (Z) lists 3 angles" in r.stderr
     r = run("sweep", "--groups", "16")
     assert r.returncode == 2 and "16 is not a group" in r.stderr
+    r = run("refine", "--rig", str(tmp_path / "nope.yaml"))
+    assert r.returncode == 2 and "nope.yaml" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    r = run("refine", "--group", "0")
+    assert r.returncode == 2 and "groups 1-15" in r.stderr
 
 
 @pytest.mark.skipif(not TEMPLE.is_dir(), reason="../shared/data/middlebury_templeSparseRing not present")
