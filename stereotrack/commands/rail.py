@@ -18,7 +18,8 @@ def register(sub, group) -> None:
     def refine_poses(p):
         p.add_argument("--refine-poses", action="store_true",
                        help="bundle-adjust the CNC stations and arch mountings from feature tracks, with the rig file's "
-                       "errors as priors (for an imprecise CNC or arch; off by default: no gain on the shipped rig)")
+                       "errors as priors (for an imprecise CNC or arch; on group 10 EX-GT 0.165 -> 0.103 mm, but several "
+                       "minutes more on 217 images, so off by default)")
 
     def dask(p):
         p.add_argument("--workers", type=int, default=0, help="0 = in-process (default); N = a local Dask cluster of N processes")
