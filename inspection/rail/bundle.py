@@ -88,7 +88,7 @@ class _Problem:
     own least-squares optimum (Gauss-Newton on its 3 coordinates), and the Jacobian is the pose
     Jacobian projected onto the complement of the point Jacobians (Kaufman's form). This leaves
     a dense 2 n_obs x (6 + 6 n_cameras + 3 n_stations) problem; the sparse formulation with the
-    points as unknowns (LSMR) was ~10x slower on group 10's tracks and had not converged in 30
+    points as unknowns (LSMR) was ~10x slower on synthetic tracks and had not converged in 30
     evaluations."""
 
     def __init__(self, tracks: Tracks, T_nominal: np.ndarray, arch_centre_m: np.ndarray, priors: PosePriors,
