@@ -54,6 +54,8 @@ VARIANTS = {
     "thread_pool": {"detection.inline": False},  # a pool thread detects (the default)
     "inline": {"detection.inline": True},  # the capture thread detects: one hand-over less per frame
     "gil_5ms": {"gil_switch_interval_s": 0.005},  # Python's default switch interval
+    # the per-frame angle refinement (tracker.angle_refine, on by default) is the costliest stage
+    "no_angle_refine": {"measure.refine_angles": False},
 }
 
 RIG_4 = "hardware/sim/virtual_rig_4.yaml"  # relative to the repository root (see _rig_path)

@@ -164,8 +164,8 @@ class MeasureConfig:
         ``camera_time_offsets``) from its frame stamps before pairing and encoder interpolation.
     encoder_model : correct the encoder readings with the rig file's periodic-error terms
         (``encoder_fourier_ticks``); False: plain ticks (ablation, :func:`tracker.measure.rig_for_models`).
-    lens_model : the rig file's full distortion vector; False: only OpenCV's first five
-        coefficients (the seed's lens model; ablation).
+    lens_model : the rig file's full distortion vector; False: OpenCV's five coefficients
+        fitted to it over the image (the seed's lens model; ablation).
     """
 
     method: str = "midpoint"

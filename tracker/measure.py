@@ -337,10 +337,8 @@ def stereo_result(frame_index: int, jobs: dict, dets: dict, meas: PairMeasuremen
 def rig_for_models(rig, config):
     """The rig file as the loop uses it with ``config`` (:class:`tracker.config.MeasureConfig`):
     unchanged, or a copy without the models switched off (``encoder_model``: no periodic-error
-    terms; ``lens_model``: distortion cut to OpenCV's five coefficients). For ablations."""
+    terms; ``lens_model``: OpenCV's five coefficients fitted to the full lens). For ablations."""
     import copy
-
-    from vision.camera import CameraModel
 
     if config.encoder_model and config.lens_model:
         return rig
@@ -351,5 +349,5 @@ def rig_for_models(rig, config):
                 a.encoder_fourier_ticks, a.encoder_fourier_sigma_ticks = [], []
                 a.gear_fourier_ticks, a.gear_fourier_sigma_ticks = [], []
     if not config.lens_model:
-        rig.cameras = {k: CameraModel(c.K, np.asarray(c.dist, float)[:5], c.image_size) for k, c in rig.cameras.items()}
+        rig.cameras = {k: c.five_coefficient_equivalent() for k, c in rig.cameras.items()}
     return rig

@@ -143,6 +143,32 @@ class CameraModel:
         u, v = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
         return self.unproject(np.stack([u, v], -1).reshape(-1, 2)).reshape(h, w, 3)
 
+    def five_coefficient_equivalent(self, grid: tuple[int, int] = (41, 31)) -> CameraModel:
+        """The same camera with OpenCV's plain ``(k1, k2, p1, p2, k3)`` fitted to this model's
+        distortion over the image (the ablation of a richer lens model).
+
+        Cutting a rational model to its first five terms is not a lens: its k1-k3 are balanced
+        by the denominator's k4-k6 and alone can move the edge by metres. The plain model is
+        linear in its coefficients given the undistorted coordinates, so one least-squares solve
+        over a pixel grid gives the best plain model of the same lens.
+        """
+        if len(self.dist) <= 5:
+            return CameraModel(self.K.copy(), _full_dist(self.dist)[:5], self.image_size)
+        w, h = self.image_size
+        u, v = np.meshgrid(np.linspace(0, w - 1, grid[0]), np.linspace(0, h - 1, grid[1]))
+        uv = np.stack([u.ravel(), v.ravel()], -1)
+        x, y = self.undistort_normalized(uv).T
+        Kinv = np.linalg.inv(self.K)
+        xd, yd = (uv @ Kinv[:2, :2].T + Kinv[:2, 2]).T
+        r2 = x * x + y * y
+        # rows: x_d - x and y_d - y as linear in (k1, k2, p1, p2, k3)
+        ax = np.stack([x * r2, x * r2**2, 2 * x * y, r2 + 2 * x * x, x * r2**3], -1)
+        ay = np.stack([y * r2, y * r2**2, r2 + 2 * y * y, 2 * x * y, y * r2**3], -1)
+        A = np.concatenate([ax, ay])
+        b = np.concatenate([xd - x, yd - y])
+        d5 = np.linalg.lstsq(A, b, rcond=None)[0]
+        return CameraModel(self.K.copy(), d5, self.image_size)
+
     def undistort_maps(self, new_K: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """``cv2.remap`` maps that produce the undistorted image with camera matrix ``new_K``."""
         return cv2.initUndistortRectifyMap(

@@ -47,3 +47,26 @@ def test_yaml_round_trip_and_bad_field():
 def test_skew_is_rejected_because_opencv_ignores_it():
     with pytest.raises(ValueError, match="no skew"):
         CameraModel([[1000, 0.5, 10], [0, 1000, 10], [0, 0, 1]], np.zeros(5), (20, 20))
+
+
+def _grid_error_px(model: CameraModel, reference: CameraModel) -> float:
+    """Largest pixel distance between ``model`` and ``reference`` over the reference's image."""
+    w, h = reference.image_size
+    u, v = np.meshgrid(np.linspace(0, w - 1, 30), np.linspace(0, h - 1, 20))
+    uv = np.stack([u.ravel(), v.ravel()], -1)
+    rays = np.c_[reference.undistort_normalized(uv), np.ones(len(uv))]
+    return float(np.nanmax(np.linalg.norm(model.project(rays) - uv, axis=1)))
+
+
+def test_five_coefficient_equivalent_is_exact_for_a_plain_lens_and_close_for_a_rational_one():
+    K = np.array([[1400.0, 0, 812.5], [0, 1400.0, 617.5], [0, 0, 1]])
+    d5 = np.array([-0.101, 0.118, 0.00042, -0.00031, 0.0])
+    plain = CameraModel(K, np.r_[d5, 0, 0, 0], (1626, 1236))  # the rational form of a plain lens
+    np.testing.assert_allclose(plain.five_coefficient_equivalent().dist, d5, atol=1e-9)
+    # a rational lens whose k1 is balanced by k4: its first five terms alone are no lens
+    rational = CameraModel(K, np.r_[d5[0] + 20.0, d5[1:], 20.0, 0, 0], (1626, 1236))
+    cut = CameraModel(K, rational.dist[:5], rational.image_size)
+    fitted = rational.five_coefficient_equivalent()
+    assert len(fitted.dist) == 5
+    assert _grid_error_px(fitted, rational) < 1.5
+    assert _grid_error_px(cut, rational) > 100.0
