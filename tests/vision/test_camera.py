@@ -21,6 +21,14 @@ def test_project_agrees_with_opencv(dist):
 
 
 @pytest.mark.parametrize("dist", DISTS)
+def test_project_opencv_is_project_in_front_of_the_camera(dist):
+    cam = CameraModel(K, dist, (1626, 1236))
+    p = np.random.default_rng(2).uniform([-1, -0.8, 0.3], [1, 0.8, 6], (200, 3))
+    assert np.abs(cam.project_opencv(p) - cam.project(p)).max() < 1e-9
+    assert cam.project_opencv(p[:1]).shape == (1, 2)
+
+
+@pytest.mark.parametrize("dist", DISTS)
 def test_unproject_inverts_project_to_the_corners(dist):
     cam = CameraModel(K, dist, (1626, 1236))
     w, h = cam.image_size
