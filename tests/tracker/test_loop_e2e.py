@@ -27,8 +27,9 @@ from tracker.config import PlayConfig, TrackerConfig  # noqa: E402
 from tracker.loop import Tracker  # noqa: E402
 
 
-def _run_fake(duration_s: float, *, during=None, drop_probability=0.0, occlude=None, seed=0, config=None):
-    rig, board, scene, servos, bus, cams = build(seed=seed, drop_probability=drop_probability)
+def _run_fake(duration_s: float, *, during=None, drop_probability=0.0, occlude=None, seed=0, config=None,
+              noise_px=0.2):
+    rig, board, scene, servos, bus, cams = build(seed=seed, drop_probability=drop_probability, noise_px=noise_px)
     tr = Tracker(rig, cams, bus, board=board, detector_factory=FakeDetector, config=config or fake_config())
     scene.t0_ns = time.monotonic_ns()  # the crane starts moving when the loop starts
     if occlude is not None:
@@ -60,7 +61,10 @@ def test_fake_rig_tracks_the_tip_and_keeps_it_in_view():
     err = _tip_errors_m(tr, scene)
     assert len(err) >= 0.9 * st.frames
     rms = math.sqrt(np.mean(err**2))
-    assert rms < 0.0025, f"tip RMS {rms * 1e3:.2f} mm"
+    # the 0.2 px corner noise dominates on this geometry: 2.43-2.46 mm RMS in 4 runs, 2.51 once in CI, and
+    # the RMS of ~120 heavy-tailed errors (max 6-7 mm) moves by several %; the loop's own error is
+    # bounded tightly by the noise-free test below
+    assert rms < 0.003, f"tip RMS {rms * 1e3:.2f} mm"
     after_1s = [r for r in tr.results if (r.t_ns - scene.t0_ns) > 1e9]
     assert after_1s and not any(any(r.lost.values()) for r in after_1s)
     # ROI tracking once the filter runs
@@ -76,6 +80,16 @@ def test_fake_rig_tracks_the_tip_and_keeps_it_in_view():
     assert r.boom["radius_m"] == pytest.approx(scene.radius_m, abs=0.01)
     assert {"total", "detect_cam0", "triangulate", "filter", "control"} <= set(r.latency_ms)
     assert all(np.isfinite(v) for v in r.control_rad_s["gimbal0"])
+
+
+def test_fake_rig_without_pixel_noise_tracks_within_the_loops_own_error():
+    # what is left without corner noise is the loop's: pairing, encoder interpolation, filter
+    # (0.65-0.78 mm RMS measured, on a quiet machine and with the loop starved of CPU)
+    tr, st, scene, bus = _run_fake(4.0, noise_px=0.0)
+    err = _tip_errors_m(tr, scene)
+    assert len(err) >= 0.9 * st.frames > 0
+    rms = math.sqrt(np.mean(err**2))
+    assert rms < 0.0012, f"tip RMS {rms * 1e3:.2f} mm"
 
 
 def test_survives_a_servo_silent_for_two_seconds():
