@@ -37,6 +37,17 @@ from vision.transforms import adjoint, exp_so3, gimbal_pose, invert_T, make_T
 
 FREE, GIMBAL, WORLD = 0, 1, 2
 INTRINSIC_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
+# the further coefficients of OpenCV's 8- and 12-coefficient models, in its order
+_RICH_NAMES = ("k4", "k5", "k6", "s1", "s2", "s3", "s4")
+
+
+def intrinsic_names(camera: CameraModel) -> tuple[str, ...]:
+    """The refined intrinsics of ``camera``: fx, fy, cx, cy and every coefficient of its lens
+    model (at least the 5 of OpenCV's default). All of them: with the principal point free and
+    the thin-prism r^2 terms held, the refinement could not move the principal point along the
+    direction where it trades against the camera's orientation (it would take s1/s3 along)."""
+    n = max(5, len(camera.dist))
+    return INTRINSIC_NAMES + _RICH_NAMES[: n - 5]
 
 
 def _perp_basis(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -294,7 +305,7 @@ class Bundle:
 
         for c in range(nc):
             if self.f_intr[c]:
-                add(("intr", c), [f"cam{c}.{n}" for n in INTRINSIC_NAMES])
+                add(("intr", c), [f"cam{c}.{n}" for n in intrinsic_names(cameras[c])])
         self._bases = []
         for gi, g in enumerate(gimbals):
             m = g.model
@@ -334,7 +345,7 @@ class Bundle:
         K[1, 2] += d[3]
         dist = np.zeros(max(5, len(cam.dist)))
         dist[: len(cam.dist)] = cam.dist
-        dist[:5] += d[4:9]
+        dist += d[4:]
         return CameraModel(K, dist, cam.image_size)
 
     def gimbal_at(self, x: np.ndarray, gi: int) -> tuple[GimbalModel, np.ndarray]:
@@ -500,7 +511,8 @@ class Bundle:
             J_uv_p[sel, 1, 0] = fy * b * iz
             J_uv_p[sel, 1, 1] = fy * d * iz
             J_uv_p[sel, 1, 2] = -fy * (b * xx + d * yy) * iz
-            rich = len(cam.dist) > 5 and bool(np.any(np.asarray(cam.dist[5:]) != 0))
+            n_int = self.blocks[("intr", c)].stop - self.blocks[("intr", c)].start if self.f_intr[c] else 0
+            rich = (len(cam.dist) > 5 and bool(np.any(np.asarray(cam.dist[5:]) != 0))) or n_int > len(INTRINSIC_NAMES)
             if rich:
                 # rational / thin-prism terms (the 8- and 12-coefficient lens models): the formulas
                 # above are the 5-coefficient model's; central differences of the full projection
@@ -510,7 +522,7 @@ class Bundle:
                     J_uv_p[sel, :, k] = (cam.project(P + dp) - cam.project(P - dp)) / 2e-6
             if self.f_intr[c] and rich:
                 c0 = self.blocks[("intr", c)].start
-                for k in range(len(INTRINSIC_NAMES)):
+                for k in range(n_int):
                     hk = 1e-3 if k < 4 else 1e-7
                     xp, xm = x.copy(), x.copy()
                     xp[c0 + k] += hk

@@ -30,6 +30,9 @@ MODELS = {
     # Rational + thin prism (s1..s4: a tilted or decentred element): 12 coefficients.
     "thin_prism": (cv2.CALIB_RATIONAL_MODEL | cv2.CALIB_THIN_PRISM_MODEL,
                    ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6", "s1", "s2", "s3", "s4")),
+    # + tilted sensor (taux, tauy: Scheimpflug): 14 coefficients.
+    "tilted": (cv2.CALIB_RATIONAL_MODEL | cv2.CALIB_THIN_PRISM_MODEL | cv2.CALIB_TILTED_MODEL,
+               ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6", "s1", "s2", "s3", "s4", "taux", "tauy")),
 }
 # Order of calibrateCameraExtended's stdDeviationsIntrinsics (OpenCV 5.1 docs).
 _STD_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6",
@@ -210,6 +213,26 @@ def _rt_to_T(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
     return T
 
 
+def solve_opencv(views: Sequence[ViewObservation], image_size: tuple[int, int], model: str,
+                 where: str = "the images"):
+    """OpenCV's calibration of ``views`` with ``model``: (rms, K, dist, rvecs, tvecs, std, per_view_rms).
+
+    The raw solve (any key of :data:`MODELS`, the 14-coefficient tilted model included, which
+    :class:`CameraModel` does not hold); :func:`calibrate_views` wraps it."""
+    flags, dist_names = MODELS[model]
+    obj = [np.ascontiguousarray(v.object_points_m, np.float32).reshape(-1, 1, 3) for v in views]
+    img = [np.ascontiguousarray(v.corners_px, np.float32).reshape(-1, 1, 2) for v in views]
+    try:
+        rms, K, dist, rvecs, tvecs, std_int, _std_ext, per_view = cv2.calibrateCameraExtended(
+            obj, img, tuple(int(s) for s in image_size), None, None, flags=flags,
+            # OpenCV's default stops after 30 iterations; the rational model sometimes needs more.
+            criteria=(cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, np.finfo(float).eps),
+        )
+    except cv2.error as exc:
+        raise EstimationError(f"OpenCV calibration failed on '{where}': {exc.err}") from None
+    return rms, K, np.asarray(dist, float).ravel()[: len(dist_names)], rvecs, tvecs, std_int, per_view
+
+
 def calibrate_views(
     views: Sequence[ViewObservation],
     image_size: tuple[int, int],
@@ -238,8 +261,8 @@ def calibrate_views(
         and at infinity: ``extras["projection_uncertainty_px"]`` (summary figures) and
         ``extras["projection_uncertainty"]`` (the maps).
     """
-    if model not in MODELS:
-        raise InputError(f"model must be one of {sorted(MODELS)}, got {model!r}")
+    if model not in MODELS or len(MODELS[model][1]) > 12:
+        raise InputError(f"model must be one of {sorted(m for m in MODELS if len(MODELS[m][1]) <= 12)}, got {model!r}")
     if len(views) < MIN_VIEWS:
         tried = len(views) + len(rejected)
         if not views:
@@ -248,18 +271,8 @@ def calibrate_views(
             f"the board was found in only {len(views)} of {tried} image(s) of '{where}'; "
             f"intrinsic calibration needs at least {MIN_VIEWS} views"
         )
-    flags, dist_names = MODELS[model]
-    obj = [np.ascontiguousarray(v.object_points_m, np.float32).reshape(-1, 1, 3) for v in views]
-    img = [np.ascontiguousarray(v.corners_px, np.float32).reshape(-1, 1, 2) for v in views]
-    try:
-        rms, K, dist, rvecs, tvecs, std_int, _std_ext, per_view = cv2.calibrateCameraExtended(
-            obj, img, tuple(int(s) for s in image_size), None, None, flags=flags,
-            # OpenCV's default stops after 30 iterations; the rational model sometimes needs more.
-            criteria=(cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, np.finfo(float).eps),
-        )
-    except cv2.error as exc:
-        raise EstimationError(f"OpenCV calibration failed on '{where}': {exc.err}") from None
-    dist = np.asarray(dist, float).ravel()[: len(dist_names)]
+    dist_names = MODELS[model][1]
+    rms, K, dist, rvecs, tvecs, std_int, per_view = solve_opencv(views, image_size, model, where)
     camera = CameraModel(K=K, dist=dist, image_size=tuple(image_size))
     std = np.asarray(std_int, float).ravel()
     std_intrinsics = {n: float(s) for n, s in zip(_STD_NAMES, std, strict=False) if n in ("fx", "fy", "cx", "cy") + dist_names}

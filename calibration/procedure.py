@@ -103,7 +103,7 @@ class ProcedureResult:
     board_views: list = field(default_factory=list)
 
 
-def _chessboard_poses(n: int, board, rng) -> list[np.ndarray]:
+def _chessboard_poses(n: int, board, rng, max_tilt_deg: float = 28.0) -> list[np.ndarray]:
     """T_cam_board poses that tile the image and tilt the board (the technician's moves).
 
     Poses whose corners would leave the image of the data-sheet camera (12 mm, 4.4 um, centred)
@@ -118,7 +118,8 @@ def _chessboard_poses(n: int, board, rng) -> list[np.ndarray]:
     while len(out) < n and k < 50 * n:
         x, y = grid[k % len(grid)]
         d = 1.55 + 0.3 * ((k // len(grid)) % 2)
-        R = exp_so3(np.radians([rng.uniform(-28, 28), rng.uniform(-28, 28), rng.uniform(-10, 10)]))
+        R = exp_so3(np.radians([rng.uniform(-max_tilt_deg, max_tilt_deg), rng.uniform(-max_tilt_deg, max_tilt_deg),
+                                   rng.uniform(-10, 10)]))
         c = np.array([x * d, y * d, d])
         T = make_T(R, c - R @ centre)
         k += 1
@@ -577,7 +578,8 @@ class CalibrationSession:
             for c, m in enumerate(self.ref.gimbals):
                 m.camera = self.cam_names[c]
                 self.models.append(m)
-            self.log(f"joint refinement: rms {self.ref.solution.rms_px:.3f} px by step {self.ref.rms_px_by_step}")
+            self.log(f"joint refinement: rms {self.ref.solution.rms_px:.3f} px by step {self.ref.rms_px_by_step}, "
+                     f"{self.ref.solution.n_iterations} evaluations")
         self._timed("refine", run)
 
     def step4(self) -> None:

@@ -1,6 +1,9 @@
 """Joint refinement: one bundle adjustment over the data of every calibration step.
 
-Parameters: the intrinsics of both cameras (fx, fy, cx, cy, k1, k2, p1, p2, k3), both gimbal
+Parameters: the intrinsics of both cameras (fx, fy, cx, cy and every coefficient of the lens
+model step 1 chose: the principal point trades against the camera's orientation together with
+the tangential and thin-prism r^2 terms, so all must move; only the distortion centre tells
+them apart, weakly, and the step-2 views over the whole image see it best), both gimbal
 models (two screw axes each, backlash where both approach directions were observed), both
 base poses in the world, the pose of every step-2 pattern and of every step-1 board view.
 The world is fixed by the cross (step 3); the pattern poses tie step 2 to each gimbal base.
@@ -70,7 +73,7 @@ class RefineResult:
 
 def joint_refine(cameras: list[CameraModel], gimbals: list[GimbalData], cross: PatternGeometry,
                  board_views: list[list[BoardView]] | None = None, *, refine_intrinsics: bool = True,
-                 max_nfev: int = 100) -> RefineResult:
+                 max_nfev: int = 300) -> RefineResult:
     """Bundle adjustment over steps 1-3 (see the module docstring)."""
     obs = Observations.empty()
     objects: list[np.ndarray] = [np.eye(4)]  # 0 = the cross (= world, fixed)

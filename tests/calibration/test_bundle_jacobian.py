@@ -37,3 +37,16 @@ def test_jacobian_matches_differences_of_the_residuals(dist):
         N[:, k] = (b.residuals(xp) - b.residuals(xm)) / (2 * h)
     scale = np.abs(N).max(0) + 1e-9
     assert np.max(np.abs(J - N) / scale) < 1e-3
+
+
+@pytest.mark.parametrize("n", [4, 5, 8, 12])
+def test_every_coefficient_of_the_lens_model_is_refined(n):
+    """With s1/s3 held, the principal point could not move along its trade with the orientation."""
+    from calibration.bundle import intrinsic_names
+
+    base = cs.camera()
+    names = intrinsic_names(CameraModel(base.K, np.zeros(n), base.image_size))
+    assert names[:4] == ("fx", "fy", "cx", "cy")
+    assert len(names) == 4 + max(n, 5) and len(set(names)) == len(names)
+    if n == 12:
+        assert names[-4:] == ("s1", "s2", "s3", "s4")

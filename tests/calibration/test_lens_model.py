@@ -1,11 +1,11 @@
-"""The lens model chosen by residual structure (synthetic chessboard views)."""
+"""The lens model chosen by held-out reprojection error (synthetic chessboard views)."""
 
 import calib_synth as cs
 import numpy as np
 import pytest
 
 from calibration.intrinsics import ViewObservation
-from calibration.lens_model import choose_lens_model
+from calibration.lens_model import choose_lens_model, held_out_errors, held_out_rms
 from vision.camera import CameraModel
 
 
@@ -24,7 +24,24 @@ def test_a_thin_prism_lens_needs_12_coefficients_a_plain_one_5(prism):
     cam = CameraModel(base.K, d, base.image_size)
     ch = choose_lens_model(_views(cam, 3), cam.image_size)
     assert ch.model == ("thin_prism" if prism else "standard"), (ch.reason, ch.candidates)
-    assert "structure" in ch.reason
+    assert "held-out" in ch.reason and "structure" in ch.reason
+    c = ch.candidates
     if prism:
-        assert ch.candidates["standard"]["structure_p"] < 0.01 < ch.candidates["thin_prism"]["structure_p"]
-        assert ch.candidates["thin_prism"]["rms_px"] < ch.candidates["standard"]["rms_px"]
+        assert c["standard"]["structure_p"] < 0.01 < c["thin_prism"]["structure_p"]
+        assert c["thin_prism"]["held_out_rms_px"] < c["standard"]["held_out_rms_px"]
+        assert c["thin_prism"]["held_out_z_vs_standard"] > 2
+    else:  # in-sample the richer models always fit better; on left-out views they are no better
+        assert c["thin_prism"]["rms_px"] < c["standard"]["rms_px"]
+        assert c["thin_prism"]["held_out_z_vs_standard"] <= 2
+
+
+def test_held_out_errors_predict_left_out_views_worse_than_in_sample():
+    cam = cs.camera()
+    views = _views(cam, 5)[:8]
+    ho = held_out_errors(views, cam.image_size, "standard", folds=4)
+    assert [len(e) for e in ho] == [len(v.corners_px) for v in views]
+    r = held_out_rms(views, cam.image_size, "standard", folds=4)
+    ch = choose_lens_model(views, cam.image_size, models=("standard",), folds=4)
+    assert ch.candidates["standard"]["held_out_rms_px"] == pytest.approx(r)
+    # noise 0.05 px per coordinate: ~0.07 px in-sample, a little more on views the fit never saw
+    assert ch.candidates["standard"]["rms_px"] < r < 0.1
