@@ -22,6 +22,7 @@ from scipy.stats import chi2
 from calibration.intrinsics import MODELS, IntrinsicsResult, calibrate_views, solve_opencv
 
 ORDER = ("standard", "rational", "thin_prism")
+MAX_FOLDS = 10  # cross-validation groups at most (each is one calibration per model)
 
 
 @dataclass
@@ -57,7 +58,8 @@ def choose_lens_model(views, image_size, *, where: str = "the images", z_better:
                       models=ORDER, folds: int | None = None, **kw) -> LensChoice:
     """Calibrate each of ``models`` on ``views`` and choose by held-out reprojection error.
 
-    Every candidate predicts each view from a calibration without it (:func:`held_out_errors`);
+    Every candidate predicts each view from a calibration without it (:func:`held_out_errors`,
+    ``folds`` groups, default one per view up to :data:`MAX_FOLDS`);
     walking from the simplest model, a richer one replaces the current choice only if it
     predicts the left-out views better by more than ``z_better`` standard errors of the paired
     per-view difference (a model that is no better on unseen views is not worth its
@@ -69,7 +71,7 @@ def choose_lens_model(views, image_size, *, where: str = "the images", z_better:
         k = 4 + len(MODELS[m][1]) + 6 * len(r.per_view_rms_px)
         rss = float(sum(np.sum(x**2) for x in r.residuals_px))
         stat, p = residual_structure(r)
-        ho = held_out_errors(views, image_size, m, folds)
+        ho = held_out_errors(views, image_size, m, folds if folds is not None else min(len(views), MAX_FOLDS))
         per_view[m] = np.array([np.mean(np.sum(e**2, 1)) for e in ho])  # mean squared error per view
         cands[m] = {"rms_px": float(r.rms_px), "n_coeffs": len(MODELS[m][1]), "structure_p": p,
                     "structure_chi2": stat, "bic": float(n_obs * np.log(rss / n_obs) + k * np.log(n_obs)),

@@ -57,7 +57,13 @@ PROFILE = {"profile_velocity": 300, "profile_acceleration": 80}
 class ProcedureSettings:
     """How much data each step collects (``fast`` = the reduced CI variant)."""
 
-    intrinsics_views: int = 14
+    #: step 1: with the 12-coefficient lens the principal point is told from the camera's
+    #: orientation only by the distortion centre, a weak signal: many views, steep tilts, board
+    #: corners out to the image corners (experiments/README.md, "The principal point")
+    intrinsics_views: int = 40
+    intrinsics_tilt_deg: float = 35.0  # per board axis; beyond ~50 deg in all the corner finder errs (0.1-1 px)
+    intrinsics_spread: float = 1.5
+    intrinsics_distances_m: tuple = (1.2, 1.55, 1.85)
     axis_stops: int = 15
     axis_max_deg: float = 27.0
     axis_grid: int = 3
@@ -84,7 +90,8 @@ class ProcedureSettings:
 
     @classmethod
     def fast(cls) -> ProcedureSettings:
-        return cls(intrinsics_views=8, axis_stops=8, axis_max_deg=20.0, axis_grid=2, axis_pan_boards=(),
+        return cls(intrinsics_views=8, intrinsics_tilt_deg=28.0, intrinsics_spread=1.0,
+                   intrinsics_distances_m=(1.55, 1.85), axis_stops=8, axis_max_deg=20.0, axis_grid=2, axis_pan_boards=(),
                    axis_tilt_boards=(),
                    cross_offsets_deg=((0, 0), (-4, -2), (4, 2)), crane_slew_stops=10, crane_lift_stops=10)
 
@@ -103,21 +110,24 @@ class ProcedureResult:
     board_views: list = field(default_factory=list)
 
 
-def _chessboard_poses(n: int, board, rng, max_tilt_deg: float = 28.0) -> list[np.ndarray]:
+def _chessboard_poses(n: int, board, rng, max_tilt_deg: float = 28.0, spread: float = 1.0,
+                      distances_m: tuple = (1.55, 1.85)) -> list[np.ndarray]:
     """T_cam_board poses that tile the image and tilt the board (the technician's moves).
 
-    Poses whose corners would leave the image of the data-sheet camera (12 mm, 4.4 um, centred)
-    are skipped, as a technician watching the live view would.
+    Board centres on a 3 x 3 grid of directions (+-0.09 / +-0.06 rad times ``spread``) at each of
+    ``distances_m`` in turn, tilted up to ``max_tilt_deg`` about both board axes. Poses whose
+    corners would leave the image of the data-sheet camera (12 mm, 4.4 um, centred) are skipped,
+    as a technician watching the live view would.
     """
     P = board.object_points()
     centre = P.mean(0)
     nominal = CameraModel.from_fov(1626, 1236, NOMINAL_F_PX)
     out = []
-    grid = [(x, y) for y in (-0.06, 0.0, 0.06) for x in (-0.09, 0.0, 0.09)]
+    grid = [(x * spread, y * spread) for y in (-0.06, 0.0, 0.06) for x in (-0.09, 0.0, 0.09)]
     k = 0
     while len(out) < n and k < 50 * n:
         x, y = grid[k % len(grid)]
-        d = 1.55 + 0.3 * ((k // len(grid)) % 2)
+        d = distances_m[(k // len(grid)) % len(distances_m)]
         R = exp_so3(np.radians([rng.uniform(-max_tilt_deg, max_tilt_deg), rng.uniform(-max_tilt_deg, max_tilt_deg),
                                    rng.uniform(-10, 10)]))
         c = np.array([x * d, y * d, d])
@@ -130,13 +140,14 @@ def _chessboard_poses(n: int, board, rng, max_tilt_deg: float = 28.0) -> list[np
 
 
 def capture_intrinsics(cap: Capturer, stage, cam: str, source, board, n_views: int, rng,
-                       progress=None):
-    """Step 1 on the virtual rig: a chessboard held at varied poses in front of the camera."""
+                       progress=None, **plan):
+    """Step 1 on the virtual rig: a chessboard held at varied poses in front of the camera
+    (``plan``: the keywords of :func:`_chessboard_poses`)."""
     from calibration.intrinsics import ViewObservation
 
     views = []
     size = None
-    for k, T in enumerate(_chessboard_poses(n_views, board, rng)):
+    for k, T in enumerate(_chessboard_poses(n_views, board, rng, **plan)):
         stage.hold_board_in_front(cam, board, T)
         t = cap.now_ns()
         f = cap.grab(source, t)
@@ -389,7 +400,9 @@ class CalibrationSession:
             for cam, g in zip(self.cam_names, self.gios, strict=True):
                 self.cap.activate([g.source], self.all_sources)
                 views, size = capture_intrinsics(self.cap, self.stage, cam, g.source, board, self.s.intrinsics_views,
-                                                 self.rng, self.bar)
+                                                 self.rng, self.bar, max_tilt_deg=self.s.intrinsics_tilt_deg,
+                                                 spread=self.s.intrinsics_spread,
+                                                 distances_m=self.s.intrinsics_distances_m)
                 if self.s.lens_model == "auto":
                     from calibration.lens_model import choose_lens_model
 

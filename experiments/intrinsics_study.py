@@ -8,7 +8,9 @@ corner (detected minus the true projection): its mean over the image and its cor
 the board's tilt, i.e. whether the corner finder itself biases the principal point. Truth is
 read here only, after estimating.
 
-    python -m experiments.intrinsics_study [--views 14] [--tilt 28] [--pickle F] [--load F] [--json]
+    python -m experiments.intrinsics_study [--views 40] [--tilt 45] [--spread 1.5] [--distances 1.2 1.55 1.85]
+                                           [--pickle F] [--load F] [--json]
+    (the plan before: --views 14 --tilt 28 --spread 1 --distances 1.55 1.85)
 """
 
 from __future__ import annotations
@@ -20,17 +22,21 @@ import pickle
 import numpy as np
 
 
-def capture(n_views: int = 14, seed: int = 0, tilt_deg: float = 28.0, poses_fn=None) -> dict:
+def capture(n_views: int = 40, seed: int = 0, **plan) -> dict:
     """Step-1 views of both cameras, rendered by the virtual rig's cameras (its imaging settings,
     noise and blur) at the board poses of ``calibrate all`` (the session's generator, same seed:
-    same poses), with each pose and the truth cameras kept for scoring. The servos and the bus
+    same poses; ``plan``: the keywords of ``_chessboard_poses``, default the procedure's), with
+    each pose and the truth cameras kept for scoring. The servos and the bus
     are not run (the cameras sit at home): seconds instead of minutes on a loaded machine."""
     from calibration.intrinsics import ViewObservation
-    from calibration.procedure import _chessboard_poses
+    from calibration.procedure import ProcedureSettings, _chessboard_poses
     from hardware.sim.sim_clock import SimClock
     from hardware.sim.virtual_rig import DEFAULT, VirtualRig
     from vision.calib_boards import Chessboard
 
+    st = ProcedureSettings()
+    plan = {"max_tilt_deg": st.intrinsics_tilt_deg, "spread": st.intrinsics_spread,
+            "distances_m": st.intrinsics_distances_m, **plan}
     vr = VirtualRig.from_yaml(DEFAULT, clock=SimClock())
     rng = np.random.default_rng(seed)
     board = Chessboard(11, 8, 0.05)
@@ -38,7 +44,7 @@ def capture(n_views: int = 14, seed: int = 0, tilt_deg: float = 28.0, poses_fn=N
     for cam in sorted(vr.true_cameras):
         src = vr.cameras[cam]
         T_wc = vr.sim_camera_pose(cam)
-        Ts = (poses_fn or _chessboard_poses)(n_views, board, rng, max_tilt_deg=tilt_deg)
+        Ts = _chessboard_poses(n_views, board, rng, **plan)
         views, kept_T, true_uv = [], {}, {}
         for k, T in enumerate(Ts):
             if "calib_board" in vr.scene:
@@ -59,7 +65,7 @@ def capture(n_views: int = 14, seed: int = 0, tilt_deg: float = 28.0, poses_fn=N
 
 def score(data: dict, models=("standard", "rational", "thin_prism", "tilted")) -> dict:
     from calibration.intrinsics import solve_opencv
-    from calibration.lens_model import held_out_rms
+    from calibration.lens_model import MAX_FOLDS, held_out_rms
 
     rows = {}
     for cam, d in data["cams"].items():
@@ -79,9 +85,10 @@ def score(data: dict, models=("standard", "rational", "thin_prism", "tilted")) -
                  for v in views]
         for m in models:
             rms, K, _, _, _, std, _ = solve_opencv(views, d["size"], m)
+            folds = min(len(views), MAX_FOLDS)
             Ke = solve_opencv(exact, d["size"], m)[1]
             Kt = tc.K
-            r[m] = {"rms_px": float(rms), "held_out_rms_px": held_out_rms(views, d["size"], m),
+            r[m] = {"rms_px": float(rms), "held_out_rms_px": held_out_rms(views, d["size"], m, folds),
                     "pp_err_px": [float(K[0, 2] - Kt[0, 2]), float(K[1, 2] - Kt[1, 2])],
                     "pp_sigma_px": [float(std[2, 0]), float(std[3, 0])],
                     "f_err_pct": float(100 * (K[0, 0] / Kt[0, 0] - 1)),
@@ -92,9 +99,11 @@ def score(data: dict, models=("standard", "rational", "thin_prism", "tilted")) -
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--views", type=int, default=14)
+    ap.add_argument("--views", type=int, default=40)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--tilt", type=float, default=28.0, help="max board tilt [deg] (the procedure's: 28)")
+    ap.add_argument("--tilt", type=float, help="max board tilt [deg] (default: the procedure's)")
+    ap.add_argument("--spread", type=float, help="board directions times this (default: the procedure's)")
+    ap.add_argument("--distances", type=float, nargs="+", help="board distances [m] (default: the procedure's)")
     ap.add_argument("--pickle", help="keep the captured views here")
     ap.add_argument("--load", help="score views kept with --pickle instead of capturing")
     ap.add_argument("--json", action="store_true")
@@ -103,7 +112,9 @@ def main() -> None:
         with open(a.load, "rb") as f:
             data = pickle.load(f)
     else:
-        data = capture(a.views, a.seed, a.tilt)
+        plan = {k: v for k, v in (("max_tilt_deg", a.tilt), ("spread", a.spread),
+                                  ("distances_m", tuple(a.distances) if a.distances else None)) if v is not None}
+        data = capture(a.views, a.seed, **plan)
         if a.pickle:
             with open(a.pickle, "wb") as f:
                 pickle.dump(data, f)
