@@ -65,13 +65,14 @@ def choose_lens_model(views, image_size, *, where: str = "the images", z_better:
     per-view difference (a model that is no better on unseen views is not worth its
     coefficients). The residual-structure test (module docstring) is reported beside it."""
     cands, results, per_view = {}, {}, {}
+    n_folds = int(min(len(views), MAX_FOLDS if folds is None else folds))
     n_obs = 2 * sum(len(v.object_points_m) for v in views)
     for m in models:
         r = calibrate_views(views, image_size, model=m, where=where, **kw)
         k = 4 + len(MODELS[m][1]) + 6 * len(r.per_view_rms_px)
         rss = float(sum(np.sum(x**2) for x in r.residuals_px))
         stat, p = residual_structure(r)
-        ho = held_out_errors(views, image_size, m, folds if folds is not None else min(len(views), MAX_FOLDS))
+        ho = held_out_errors(views, image_size, m, n_folds)
         per_view[m] = np.array([np.mean(np.sum(e**2, 1)) for e in ho])  # mean squared error per view
         cands[m] = {"rms_px": float(r.rms_px), "n_coeffs": len(MODELS[m][1]), "structure_p": p,
                     "structure_chi2": stat, "bic": float(n_obs * np.log(rss / n_obs) + k * np.log(n_obs)),
@@ -88,7 +89,7 @@ def choose_lens_model(views, image_size, *, where: str = "the images", z_better:
     c = cands[best]
     others = ", ".join(f"{m} {cands[m]['held_out_rms_px']:.4f}" for m in models if m != best)
     why = (f"{best} ({c['n_coeffs']} coefficients): held-out reprojection error {c['held_out_rms_px']:.4f} px "
-           f"(views left out in turn; {others} px; a richer model must predict better by z > {z_better:g}: "
+           f"(cross-validated, {len(views)} views in {n_folds} folds; {others} px; a richer model must predict better by z > {z_better:g}: "
            f"{'; '.join(steps)}); residual structure p = {c['structure_p']:.2g}, rms {c['rms_px']:.3f} px")
     return LensChoice(results[best], best, why, cands)
 
