@@ -94,14 +94,14 @@ def choose_lens_model(views, image_size, *, where: str = "the images", z_better:
     return LensChoice(results[best], best, why, cands)
 
 
-def held_out_errors(views, image_size, model: str, folds: int | None = None) -> np.ndarray:
+def held_out_errors(views, image_size, model: str, folds: int | None = None) -> list[np.ndarray]:
     """Reprojection errors [px] of views left out of the calibration (cross-validation over views).
 
     The views are split into ``folds`` groups (default: leave one view out); each group is
     predicted by the intrinsics calibrated on the others, its board pose fitted to its own
     corners (solvePnP, then LM) with the intrinsics held. A model whose extra terms fit the noise
     or trade with the board poses predicts unseen views worse, whatever its in-sample RMS.
-    Returns the (N, 2) residuals of every corner, in the order of ``views``."""
+    Returns one (N_i, 2) array of residuals per view, in the order of ``views``."""
     import cv2
 
     n = len(views)
@@ -115,7 +115,7 @@ def held_out_errors(views, image_size, model: str, folds: int | None = None) -> 
             v = views[i]
             obj = np.ascontiguousarray(v.object_points_m, np.float64)
             uv = np.ascontiguousarray(v.corners_px, np.float64)
-            ok, rv, tv = cv2.solvePnP(obj, uv, K, dist)
+            _, rv, tv = cv2.solvePnP(obj, uv, K, dist)
             rv, tv = cv2.solvePnPRefineLM(obj, uv, K, dist, rv, tv)
             out[i] = uv - cv2.projectPoints(obj, rv, tv, K, dist)[0].reshape(-1, 2)
     return out
