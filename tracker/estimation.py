@@ -21,8 +21,6 @@ from hardware.rig import CraneArm
 from vision.camera import CameraModel
 from vision.transforms import apply_T, invert_T
 
-_ZERO3 = np.zeros(3)  # rvec, tvec of points already in the camera frame
-
 
 # ---------------------------------------------------------------------------- markers
 @dataclass(frozen=True)
@@ -242,11 +240,8 @@ def predict_roi(
     p_cam = (p - t) @ R  # = R.T (p - t): the points in the camera frame
     if p_cam[:, 2].min() <= 0.05:
         return None
-    # one OpenCV call, the same model as camera.project (this runs per frame on the capture
-    # threads under the interpreter lock: ~35 instead of ~230 us)
-    dist = np.zeros(12)
-    dist[: len(camera.dist)] = np.ravel(camera.dist)[:12]
-    uv = cv2.projectPoints(p_cam, _ZERO3, _ZERO3, np.asarray(camera.K, float), dist)[0].reshape(-1, 2)
+    # per frame on the capture threads under the interpreter lock: the one-call projection
+    uv = camera.project_opencv(p_cam)
     if not np.isfinite(uv).all():
         return None
     z = float(p_cam[:, 2].min())

@@ -12,13 +12,11 @@ import logging
 import time
 from dataclasses import dataclass, field
 
-import cv2
 import numpy as np
 
 from tracker.board import BoardModel, BoardPose, fit_board
 from tracker.counters import ms
 from tracker.estimation import (
-    _ZERO3,
     MarkerTriangulation,
     _ray_distance_m,
     fast_undistort_normalized,
@@ -239,10 +237,7 @@ def _midpoint_n(cameras: list, Ts: list, uv: list) -> tuple[np.ndarray, np.ndarr
             p_cam = (p[fin] - T[:3, 3]) @ T[:3, :3]
             e = np.full(N, np.inf)  # behind a camera that saw it: inf
             if len(p_cam):
-                # one OpenCV call, the same lens model as CameraModel.project
-                dist = np.zeros(12)
-                dist[: len(cam.dist)] = np.ravel(cam.dist)[:12]
-                proj = cv2.projectPoints(p_cam, _ZERO3, _ZERO3, np.asarray(cam.K, float), dist)[0].reshape(-1, 2)
+                proj = cam.project_opencv(p_cam)
                 e[fin] = np.where(p_cam[:, 2] > 0, np.sqrt(((proj - u[fin]) ** 2).sum(-1)), np.inf)
             err = np.where(seen[v], np.maximum(err, e), err)
     bad = ~np.isfinite(p).all(1)

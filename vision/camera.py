@@ -94,6 +94,13 @@ class CameraModel:
         xy = np.where((z > 0)[..., None], xy, np.nan)
         return self.normalized_to_pixels(self.distort_normalized(xy))
 
+    def project_opencv(self, p_cam_m: np.ndarray) -> np.ndarray:
+        """:meth:`project` in one ``cv2.projectPoints`` call (~35 instead of ~230 us for a few
+        points, for per-frame use), without its NaN for points behind the camera: callers check
+        the depth themselves."""
+        p = np.ascontiguousarray(p_cam_m, dtype=float).reshape(-1, 3)
+        return cv2.projectPoints(p, np.zeros(3), np.zeros(3), self.K, self.dist)[0].reshape(-1, 2)
+
     def project_world(self, T_cam_world: np.ndarray, p_world_m: np.ndarray) -> np.ndarray:
         """Project world points (N, 3) seen by a camera at ``T_cam_world`` to pixels (N, 2)."""
         p = np.asarray(p_world_m, dtype=float)
