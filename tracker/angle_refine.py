@@ -18,14 +18,19 @@ steps with an analytic Jacobian (:func:`pair_residuals_and_jacobian`), a few ms 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 from scipy.optimize import least_squares
 
-from vision.gimbal import rotation_about
 from vision.transforms import exp_so3, invert_T, make_T
+
+_ZERO3 = np.zeros(3)  # rvec, tvec of points already in the camera frame
+#: v @ _LEVI_CIVITA reshaped (3, 3) is the cross-product matrix [v]x (one matmul for many vectors)
+_LEVI_CIVITA = np.array([[0, 0, 0, 0, 0, -1, 0, 1, 0], [0, 0, 1, 0, 0, 0, -1, 0, 0],
+                         [0, -1, 0, 1, 0, 0, 0, 0, 0]], float)
 
 
 @dataclass
@@ -45,10 +50,11 @@ def angle_prior_sigma_rad(axis, *, unmodelled_rad: float = np.radians(0.03)) -> 
     the backlash's uncertainty (the flank offset is +-b/2), and ``unmodelled_rad`` for what no
     model holds (the gimbal gear's eccentricity, 0.01-0.04 deg; a flank change under load)."""
     # the horn's harmonics and, where the rig file has it, the gimbal gear's once-per-turn term
-    enc = np.r_[np.ravel(axis.encoder_fourier_sigma_ticks), np.ravel(getattr(axis, "gear_fourier_sigma_ticks", []))]
-    enc_rad = float(np.sqrt(np.sum(enc**2))) * axis.rad_per_tick if enc.size else 0.0
-    ticks = axis.rad_per_tick * np.sqrt(1 / 12 + 2 / 3)
-    return float(np.sqrt(enc_rad**2 + ticks**2 + (axis.backlash_sigma_rad / 2) ** 2 + unmodelled_rad**2))
+    enc = [float(v) for v in np.ravel(axis.encoder_fourier_sigma_ticks)]
+    enc += [float(v) for v in np.ravel(getattr(axis, "gear_fourier_sigma_ticks", []))]
+    enc_rad = math.sqrt(math.fsum(v * v for v in enc)) * axis.rad_per_tick
+    ticks = axis.rad_per_tick * math.sqrt(1 / 12 + 2 / 3)
+    return math.sqrt(enc_rad**2 + ticks**2 + (axis.backlash_sigma_rad / 2) ** 2 + unmodelled_rad**2)
 
 
 def refine_pair_angles(cameras: dict, gimbals: dict, angles_rad: dict, board_points: dict,
@@ -97,16 +103,10 @@ def refine_pair_angles(cameras: dict, gimbals: dict, angles_rad: dict, board_poi
 
 
 def _camera_pose(gimbal, pan_rad: float, tilt_rad: float, shift: np.ndarray):
-    """The (shifted) camera pose and both axes in the world: (T_world_cam, ω (2, 3), q (2, 3)),
-    the tilt axis carried by the pan rotation (the product of exponentials' space Jacobian)."""
-    T_wc = gimbal.T_world_cam(pan_rad, tilt_rad)
+    """The (shifted) camera pose and both axes in the world: (T_world_cam, ω (2, 3), q (2, 3))."""
+    T_wc, om, q = gimbal.pose_and_axes(pan_rad, tilt_rad)
     T_wc[:3, 3] += shift
-    R_wg, t_wg = gimbal.T_world_gimbal[:3, :3], gimbal.T_world_gimbal[:3, 3]
-    pan, tilt = gimbal.pan, gimbal.tilt
-    R1 = rotation_about(pan.omega, pan_rad)
-    om = np.stack([R_wg @ pan.omega, R_wg @ R1 @ tilt.omega])
-    q = np.stack([R_wg @ pan.q_m + t_wg, R_wg @ (R1 @ (tilt.q_m - pan.q_m) + pan.q_m) + t_wg]) + shift
-    return T_wc, om, q
+    return T_wc, om, q + shift
 
 
 def pair_residuals_and_jacobian(cameras: dict, gimbals: dict, cams: list, th: np.ndarray, board_points: dict,
@@ -116,48 +116,62 @@ def pair_residuals_and_jacobian(cameras: dict, gimbals: dict, cams: list, th: np
     (2 N, 4 + 6) with respect to the four angles and the board's left increment (rotation
     vector, then translation, world frame). The projection's Jacobian is OpenCV's
     (``projectPoints`` of the camera-frame points: its derivative by ``tvec``); the gimbal's is the
-    screw axes' (a point moves by ω × (p - q) per radian about an axis through q)."""
+    screw axes' (a point moves by ω × (p - q) per radian about an axis through q).
+
+    One ``projectPoints`` per camera; everything else on all cameras' rows at once (a few
+    dozen corners per camera: the cost is the number of NumPy calls, not the arithmetic)."""
     R_b, t_b = T_world_board[:3, :3], T_world_board[:3, 3]
-    res, jac = [], []
+    ns = [len(board_points[c][0]) for c in cams]
+    a = np.concatenate([board_points[c][0] for c in cams]) @ R_b.T  # board points rotated into the world
+    p_w = a + t_b
+    n = len(a)
+    J = np.zeros((n, 2, 10))
+    e = np.empty((n, 2))
+    z = np.empty(n)
+    i = 0
     for k, c in enumerate(cams):
-        P, uv = board_points[c]
-        cam = cameras[c]
+        j = i + ns[k]
         T_wc, om, q = _camera_pose(gimbals[c], th[2 * k], th[2 * k + 1], shift[c])
-        R_cw = T_wc[:3, :3].T
-        a = P @ R_b.T  # board points rotated into the world, before the translation
-        p_w = a + t_b
-        p_c = (p_w - T_wc[:3, 3]) @ R_cw.T
-        proj, J_cv = cv2.projectPoints(p_c.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), cam.K, cam.dist)
-        n = len(P)
-        G = J_cv[:, 3:6].reshape(n, 2, 3) @ R_cw  # d uv / d p_world
-        Jc = np.zeros((n, 2, 10))
-        for j in range(2):  # this camera's pan and tilt: the camera turns, the points turn back
-            x, y, z = om[j]
-            v = (p_w - q[j]) @ np.array([[0.0, z, -y], [-z, 0.0, x], [y, -x, 0.0]])  # ω × (p - q)
-            Jc[:, :, 2 * k + j] = -np.einsum("nij,nj->ni", G, v)
-        # board increment: d p_w = w × a + dt, so d uv_i / dw = a × g_i for each row g_i of G
-        g0, g1, g2 = G[..., 0], G[..., 1], G[..., 2]
-        ax, ay, az = a[:, 0:1], a[:, 1:2], a[:, 2:3]
-        Jc[:, :, 4], Jc[:, :, 5], Jc[:, :, 6] = ay * g2 - az * g1, az * g0 - ax * g2, ax * g1 - ay * g0
-        Jc[:, :, 7:10] = G
-        e = proj.reshape(-1, 2) - uv
-        e[p_c[:, 2] <= 0] = np.nan  # behind the camera: no residual (weight 0)
-        res.append(e.ravel())
-        jac.append(Jc.reshape(2 * n, 10))
-    return np.concatenate(res), np.vstack(jac)
+        R_wc = T_wc[:3, :3]
+        pw = p_w[i:j]
+        p_c = (pw - T_wc[:3, 3]) @ R_wc  # R_cw (p - t)
+        cam = cameras[c]
+        proj, J_cv = cv2.projectPoints(p_c, _ZERO3, _ZERO3, cam.K, cam.dist)
+        G = (J_cv[:, 3:6] @ R_wc.T).reshape(-1, 2, 3)  # d uv / d p_world
+        J[i:j, :, 7:10] = G
+        # this camera's pan and tilt: the camera turns, the points turn back by ω × (p - q)
+        W = (om @ _LEVI_CIVITA).reshape(2, 3, 3)  # [ω]x of each axis
+        V = pw @ W.transpose(0, 2, 1) - np.einsum("akm,am->ak", W, q)[:, None, :]  # (2 axes, n, 3)
+        J[i:j, :, 2 * k:2 * k + 2] = -np.einsum("nim,anm->nia", G, V)
+        e[i:j] = proj.reshape(-1, 2) - board_points[c][1]
+        z[i:j] = p_c[:, 2]
+        i = j
+    # board increment: d p_w = w × a + dt, so d uv_i / dw = a × g_i for each row g_i of G
+    S = (a @ _LEVI_CIVITA).reshape(n, 3, 3)  # [a]x per row
+    J[:, :, 4:7] = np.matmul(J[:, :, 7:10], S.transpose(0, 2, 1))  # g^T [a]x^T = (a × g)^T
+    e[z <= 0] = np.nan  # behind the camera: no residual (weight 0)
+    return e.ravel(), J.reshape(2 * n, 10)
 
 
 def _gauss_newton(cameras, gimbals, cams, th0, sig, board_points, T_wb0, shift, *, sigma_px, f_scale, max_iter):
     """Iteratively reweighted Gauss-Newton on the MAP problem (the soft-L1 loss of the image
     residuals as IRLS weights, as SciPy's; the angle prior Gaussian). Returns (x, T_world_board,
     image residuals [px], the weighted Jacobian whose J^T J is the information at the solution)."""
-    prior = np.c_[np.diag(1.0 / sig), np.zeros((4, 6))]
+    prior = np.zeros((4, 10))
+    prior[:, :4] = np.diag(1.0 / sig)
 
     def system(x, T_wb):
         r, J = pair_residuals_and_jacobian(cameras, gimbals, cams, th0 + x, board_points, T_wb, shift)
-        z = np.nan_to_num(r / sigma_px, nan=0.0)
-        w = np.where(np.isfinite(r), (1.0 + (z / f_scale) ** 2) ** -0.25, 0.0)  # sqrt of soft-L1's rho'
-        return r, np.vstack([J * (w / sigma_px)[:, None], prior]), np.r_[z * w, x / sig]
+        n = len(r)
+        fin = np.isfinite(r)
+        z = np.where(fin, r, 0.0) / sigma_px
+        w = np.where(fin, (1.0 + (z / f_scale) ** 2) ** -0.25, 0.0)  # sqrt of soft-L1's rho'
+        Jw, rw = np.empty((n + 4, 10)), np.empty(n + 4)
+        np.multiply(J, (w / sigma_px)[:, None], out=Jw[:n])
+        Jw[n:] = prior
+        np.multiply(z, w, out=rw[:n])
+        rw[n:] = x / sig
+        return r, Jw, rw
 
     x = np.zeros(4)
     T_wb = np.array(T_wb0, float)
@@ -171,7 +185,7 @@ def _gauss_newton(cameras, gimbals, cams, th0, sig, board_points, T_wb0, shift, 
         if np.all(np.abs(step[:4]) < 1e-3 * sig) and np.linalg.norm(step[4:]) < 1e-7:
             break
     r, Jw, _rw = system(x, T_wb)
-    z = np.nan_to_num(r / sigma_px, nan=0.0)
+    z = np.where(np.isfinite(r), r, 0.0) / sigma_px
     cost = float(np.sum(f_scale**2 * (np.sqrt(1.0 + (z / f_scale) ** 2) - 1.0)) + 0.5 * np.sum((x / sig) ** 2))
     return x, T_wb, r, Jw, cost
 
@@ -236,7 +250,7 @@ def refine_measurement(pair_markers: dict, angles_rad: dict, cameras: dict, gimb
     pts = {}
     for c in angles_rad:
         ids, corners = pair_markers[c]
-        on = np.isin(ids, board.ids)
+        on = board.on_board(ids)
         if on.sum() < min_markers:
             return None
         pts[c] = (board.corners_of(ids[on]).reshape(-1, 3), np.asarray(corners, float)[on].reshape(-1, 2))

@@ -8,6 +8,7 @@ marker corners and ``tip_point_m``), ``world``. Units: m.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -50,9 +51,19 @@ class BoardModel:
         return cls(ids=ids, corners_board_m=corners, tip_point_m=np.asarray(board.tip_point_m, float).reshape(3),
                    tracked_id=int(tracked), dictionary=str(getattr(board, "dictionary", "DICT_4X4_250")))
 
+    @cached_property
+    def _row_of(self) -> dict[int, int]:
+        return {int(i): k for k, i in enumerate(self.ids.tolist())}
+
     def corners_of(self, ids: np.ndarray) -> np.ndarray:
-        idx = {int(i): k for k, i in enumerate(self.ids)}
-        return self.corners_board_m[[idx[int(i)] for i in ids]]
+        idx = self._row_of
+        return self.corners_board_m[[idx[i] for i in np.asarray(ids).tolist()]]
+
+    def on_board(self, ids: np.ndarray) -> np.ndarray:
+        """Boolean mask of ``ids`` that are this board's markers (``np.isin`` costs ~20 us per call
+        on the hot path; a handful of ids are looked up in a dict)."""
+        idx = self._row_of
+        return np.array([i in idx for i in np.asarray(ids).tolist()], dtype=bool)
 
     @property
     def centre_m(self) -> np.ndarray:
@@ -113,7 +124,7 @@ def fit_board(
 
     Returns None when fewer than ``min_markers`` markers of the board were triangulated.
     """
-    on_board = np.isin(markers.ids, board.ids)
+    on_board = board.on_board(markers.ids)
     ids = markers.ids[on_board]
     if len(ids) < max(1, min_markers):
         return None

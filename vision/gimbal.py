@@ -169,20 +169,52 @@ class GimbalModel:
         """(4, 4) camera pose in the gimbal base; (..., 4, 4) for arrays of angles."""
         if np.ndim(pan_rad) or np.ndim(tilt_rad):
             return gimbal_pose(self.M_gimbal_cam, self.pan.screw, self.tilt.screw, pan_rad, tilt_rad)
-        R1 = rotation_about(self.pan.omega, float(pan_rad))
-        R2 = rotation_about(self.tilt.omega, float(tilt_rad))
-        q1, q2 = self.pan.q_m, self.tilt.q_m
-        R12 = R1 @ R2
-        t12 = R1 @ (q2 - R2 @ q2) + (q1 - R1 @ q1)
-        M = self.M_gimbal_cam
-        T = np.empty((4, 4))
-        T[:3, :3] = R12 @ M[:3, :3]
-        T[:3, 3] = R12 @ M[:3, 3] + t12
-        T[3] = (0.0, 0.0, 0.0, 1.0)
-        return T
+        return (_trig_outer(pan_rad, tilt_rad) @ self._basis()[0]).reshape(4, 4)
 
     def T_world_cam(self, pan_rad, tilt_rad) -> np.ndarray:
-        return self.T_world_gimbal @ self.T_gimbal_cam(pan_rad, tilt_rad)
+        if np.ndim(pan_rad) or np.ndim(tilt_rad):
+            return self.T_world_gimbal @ self.T_gimbal_cam(pan_rad, tilt_rad)
+        return (_trig_outer(pan_rad, tilt_rad) @ self._basis()[1]).reshape(4, 4)
+
+    def pose_and_axes(self, pan_rad: float, tilt_rad: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`T_world_cam` (scalar angles) and both axes in the world at that pose: directions
+        ω (2, 3) and points q (2, 3), pan first, the tilt axis carried by the pan rotation (the
+        product of exponentials' space Jacobian: a point turns by ω × (p - q) per radian about
+        each axis)."""
+        c1, s1, c2, s2 = math.cos(pan_rad), math.sin(pan_rad), math.cos(tilt_rad), math.sin(tilt_rad)
+        _, Cw, B = self._basis()
+        T = (np.array([1.0, c2, s2, c1, c1 * c2, c1 * s2, s1, s1 * c2, s1 * s2]) @ Cw).reshape(4, 4)
+        om_q = (np.array([1.0, c1, s1]) @ B).reshape(2, 2, 3)
+        return T, om_q[0], om_q[1]
+
+    def _basis(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The scalar pose as a bilinear form, cached while the model's numbers stay the same.
+
+        Each revolute factor ``exp([S] θ) = E0 + cos θ Ec + sin θ Es`` (Rodrigues: R = I + s K +
+        (1 - c) K², translation (I - R) q), so the pose is ``(1, c1, s1) ⊗ (1, c2, s2)`` times nine
+        fixed 4x4 matrices: one small product per pose instead of two Rodrigues matrices and
+        their composition (the tracker evaluates poses a dozen times per stereo frame). Returns
+        the (9, 16) bases of T_gimbal_cam and T_world_cam and the (3, 12) basis of the
+        axes of :meth:`pose_and_axes` in (1, c1, s1)."""
+        pan, tilt = self.pan, self.tilt
+        key = (pan.omega.tobytes(), pan.q_m.tobytes(), tilt.omega.tobytes(), tilt.q_m.tobytes(),
+               self.M_gimbal_cam.tobytes(), self.T_world_gimbal.tobytes())
+        cached = self.__dict__.get("_pose_basis")
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        E1, E2 = _revolute_terms(pan.omega, pan.q_m), _revolute_terms(tilt.omega, tilt.q_m)
+        Cg = np.stack([a @ b @ self.M_gimbal_cam for a in E1 for b in E2]).reshape(9, 16)
+        Cw = np.stack([self.T_world_gimbal @ a @ b @ self.M_gimbal_cam for a in E1 for b in E2]).reshape(9, 16)
+        R_wg, t_wg = self.T_world_gimbal[:3, :3], self.T_world_gimbal[:3, 3]
+        w1, q1 = R_wg @ _unit(pan.omega), R_wg @ pan.q_m + t_wg
+        q2h = np.r_[tilt.q_m, 1.0]
+        rows = []
+        for k, a in enumerate(E1):  # the constant term carries the pan axis and the world offset
+            w2, q2 = R_wg @ (a[:3, :3] @ _unit(tilt.omega)), (self.T_world_gimbal @ a @ q2h)[:3]
+            rows.append(np.r_[w1 if k == 0 else np.zeros(3), w2, q1 if k == 0 else np.zeros(3), q2])
+        basis = (Cg, Cw, np.stack(rows))
+        self.__dict__["_pose_basis"] = (key, basis)
+        return basis
 
     def angles_from_ticks(self, pan_ticks, tilt_ticks) -> tuple[np.ndarray, np.ndarray]:
         return self.pan.ticks_to_rad(pan_ticks), self.tilt.ticks_to_rad(tilt_ticks)
@@ -200,3 +232,28 @@ def rotation_about(omega: np.ndarray, theta_rad: float) -> np.ndarray:
         [y * x * C + z * s, c + y * y * C, y * z * C - x * s],
         [z * x * C - y * s, z * y * C + x * s, c + z * z * C],
     ])
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    v = np.asarray(v, float)
+    return v / np.linalg.norm(v)
+
+
+def _revolute_terms(omega: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(E0, Ec, Es), (4, 4) each, with ``exp([S] θ) = E0 + cos θ Ec + sin θ Es`` for the revolute
+    axis through ``q`` along ``omega`` (normalised here)."""
+    x, y, z = _unit(omega)
+    K = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    K2 = K @ K
+    q = np.asarray(q, float)
+    E0, Ec, Es = np.zeros((4, 4)), np.zeros((4, 4)), np.zeros((4, 4))
+    E0[:3, :3], E0[:3, 3], E0[3, 3] = np.eye(3) + K2, -K2 @ q, 1.0
+    Ec[:3, :3], Ec[:3, 3] = -K2, K2 @ q
+    Es[:3, :3], Es[:3, 3] = K, -K @ q
+    return E0, Ec, Es
+
+
+def _trig_outer(pan_rad: float, tilt_rad: float) -> np.ndarray:
+    """(1, c1, s1) ⊗ (1, c2, s2), (9,)."""
+    c1, s1, c2, s2 = math.cos(pan_rad), math.sin(pan_rad), math.cos(tilt_rad), math.sin(tilt_rad)
+    return np.array([1.0, c2, s2, c1, c1 * c2, c1 * s2, s1, s1 * c2, s1 * s2])
