@@ -265,10 +265,11 @@ def refine_measurement(pair_markers: dict, angles_rad: dict, cameras: dict, gimb
     return min(fits, key=lambda r: r.cost)
 
 
-def remeasure(pair, T_world_cam: dict, tri, pose, *, cameras: dict, gimbals: dict, board, config):
+def remeasure(pair, T_world_cam: dict, tri, pose, *, cameras: dict, gimbals: dict, board, config, corners=None):
     """The hook of :func:`tracker.measure.measure_pair`: refine the angles of a pair with a board
     fit, then triangulate and fit again at the refined camera poses. Returns (T_world_cam, tri,
-    pose), unchanged when the refinement has too few markers or does not converge."""
+    pose), unchanged when the refinement has too few markers or does not converge. ``corners``:
+    the pair's :class:`tracker.estimation.StereoCorners` if the first triangulation made them."""
     from tracker.board import fit_board
     from tracker.estimation import triangulate_markers
     from tracker.measure import motion_compensated
@@ -289,7 +290,7 @@ def remeasure(pair, T_world_cam: dict, tri, pose, *, cameras: dict, gimbals: dic
     if config.motion_compensation and pair.velocity_m_s is not None:
         T_tri = motion_compensated(T_new, pair.t_exposure_ns, pair.t_pair_ns, pair.velocity_m_s)
     tri2 = triangulate_markers([cameras[c] for c in cams], [T_tri[c] for c in cams],
-                               [pair.markers[c] for c in cams], method=config.method)
+                               [pair.markers[c] for c in cams], method=config.method, corners=corners)
     pose2 = fit_board(board, tri2) if len(tri2) else None
     if pose2 is None or pose2.rms_m > config.max_fit_rms_m:
         return T_world_cam, tri, pose

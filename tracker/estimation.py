@@ -95,12 +95,12 @@ def fast_undistort_normalized(camera: CameraModel, uv_px: np.ndarray) -> np.ndar
     if len(uv) == 0:
         return uv.copy()
     xy = cv2.undistortPoints(uv.reshape(-1, 1, 2), camera.K, camera.dist, criteria=_UNDISTORT_CRITERIA).reshape(-1, 2)
-    K = camera.K
-    target = np.empty_like(uv)
-    target[:, 1] = (uv[:, 1] - K[1, 2]) / K[1, 1]
-    target[:, 0] = (uv[:, 0] - K[0, 2] - K[0, 1] * target[:, 1]) / K[0, 0]
+    # the round trip in pixels (one OpenCV call), the miss in normalised units as before
+    xy1 = np.empty((len(xy), 3))
+    xy1[:, :2], xy1[:, 2] = xy, 1.0
     with np.errstate(invalid="ignore"):
-        bad = ~(np.abs(camera.distort_normalized(xy) - target).max(axis=1) <= 1e-10)
+        miss = np.abs(camera.project_opencv(xy1) - uv) / (camera.K[0, 0], camera.K[1, 1])
+        bad = ~(miss.max(axis=1) <= 1e-10)
     if bad.any():
         xy[bad] = camera.undistort_normalized(uv[bad])
     return xy
@@ -139,11 +139,38 @@ def _midpoint(c1: np.ndarray, d1: np.ndarray, c2: np.ndarray, d2: np.ndarray) ->
     return p, gap
 
 
+@dataclass(frozen=True)
+class StereoCorners:
+    """The corners of the markers both views see, and their undistorted normalised coordinates:
+    pose-independent, so computed once per pair although the angle refinement triangulates the
+    same pixels again at its refined poses (:func:`tracker.angle_refine.remeasure`).
+
+    ids : (M,) ; uv_px : per view (4 M, 2) ; xy : per view (4 M, 2) normalised, undistorted."""
+
+    ids: np.ndarray
+    uv_px: tuple[np.ndarray, np.ndarray]
+    xy: tuple[np.ndarray, np.ndarray]
+
+
+def stereo_corners(cameras: list[CameraModel], detections: list[tuple[np.ndarray, np.ndarray]]) -> StereoCorners:
+    """:class:`StereoCorners` of two views' detections (:func:`common_markers`,
+    :func:`fast_undistort_normalized`)."""
+    if len(cameras) != 2 or len(detections) != 2:
+        raise ValueError("stereo_corners works on exactly two views")
+    ids, ca, cb = common_markers(*detections[0], *detections[1])
+    uv = (ca.reshape(-1, 2), cb.reshape(-1, 2))
+    if not len(ids):
+        return StereoCorners(ids, uv, uv)
+    return StereoCorners(ids, uv, (fast_undistort_normalized(cameras[0], uv[0]), fast_undistort_normalized(cameras[1], uv[1])))
+
+
 def triangulate_markers(
     cameras: list[CameraModel],
     T_world_cams: list[np.ndarray],
     detections: list[tuple[np.ndarray, np.ndarray]],
     method: str = "midpoint",
+    *,
+    corners: StereoCorners | None = None,
 ) -> MarkerTriangulation:
     """Triangulate every corner of every marker seen in both views.
 
@@ -154,30 +181,36 @@ def triangulate_markers(
     detections : per view (ids (K,), corners_px (K, 4, 2)) in full-image OpenCV pixels.
     method : "midpoint" (seed 002 eq. 5-6) or "optimal" (Lindstrom), or any method of
         :func:`vision.triangulation.triangulate_pixels`.
+    corners : :func:`stereo_corners` of these detections, when already computed (the
+        midpoint method then does not undistort again).
     """
     from vision.triangulation import triangulate_pixels
 
     if len(cameras) != 2 or len(T_world_cams) != 2 or len(detections) != 2:
         raise ValueError("triangulate_markers works on exactly two views")
-    ids, ca, cb = common_markers(*detections[0], *detections[1])
+    if method == "midpoint" and corners is None:
+        corners = stereo_corners(cameras, detections)
+    if corners is not None:
+        ids, (uv_a, uv_b) = corners.ids, corners.uv_px
+    else:
+        ids, ca, cb = common_markers(*detections[0], *detections[1])
+        uv_a, uv_b = ca.reshape(-1, 2), cb.reshape(-1, 2)
     if not len(ids):
         return MarkerTriangulation.empty()
-    uv_a, uv_b = ca.reshape(-1, 2), cb.reshape(-1, 2)
     M = len(ids)
     if method == "midpoint":
         # the hot path of the loop: the same closed form as triangulate_pixels (seed eq. 5-6),
         # without its general V-view bookkeeping
         Ts = [np.asarray(T, dtype=float) for T in T_world_cams]
-        dirs, reproj = [], []
-        for cam, T, uv in ((cameras[0], Ts[0], uv_a), (cameras[1], Ts[1], uv_b)):
-            xy = fast_undistort_normalized(cam, uv)
-            dirs.append(xy @ T[:3, :2].T + T[:3, 2])  # R @ (x, y, 1)
+        dirs = [xy @ T[:3, :2].T + T[:3, 2] for xy, T in zip(corners.xy, Ts, strict=True)]  # R @ (x, y, 1)
         p, gap = _midpoint(Ts[0][:3, 3], dirs[0], Ts[1][:3, 3], dirs[1])
+        err = np.full(len(p), -np.inf)
         with np.errstate(invalid="ignore"):
             for cam, T, uv in ((cameras[0], Ts[0], uv_a), (cameras[1], Ts[1], uv_b)):
-                e = np.sqrt(((cam.project((p - T[:3, 3]) @ T[:3, :3]) - uv) ** 2).sum(-1))
-                reproj.append(np.where(np.isfinite(e), e, np.inf))  # behind a camera: inf
-            err = np.maximum(reproj[0], reproj[1])
+                p_cam = (p - T[:3, 3]) @ T[:3, :3]
+                e = np.sqrt(((cam.project_opencv(p_cam) - uv) ** 2).sum(-1))
+                # behind a camera (or no projection): inf
+                np.maximum(err, np.where((p_cam[:, 2] > 0) & np.isfinite(e), e, np.inf), out=err)
         err[~np.isfinite(p).all(1)] = np.nan
     else:
         tri = triangulate_pixels(list(cameras), list(T_world_cams), [uv_a, uv_b], method=method)

@@ -20,6 +20,7 @@ from tracker.estimation import (
     MarkerTriangulation,
     _ray_distance_m,
     fast_undistort_normalized,
+    stereo_corners,
     triangulate_markers,
 )
 from tracker.types import StereoResult
@@ -107,6 +108,7 @@ def measure_pair(pair: PairInput, *, cameras: dict, gimbals: dict, board: BoardM
         events.append("stale_encoder")
 
     tri = MarkerTriangulation.empty()
+    corners = None  # two views: their undistorted corners, shared with the refinement's re-triangulation
     if len(T_world_cam) >= 2:
         cams = [c for c in cameras if c in T_world_cam]
         T_tri = T_world_cam
@@ -114,8 +116,11 @@ def measure_pair(pair: PairInput, *, cameras: dict, gimbals: dict, board: BoardM
             T_tri = motion_compensated(T_world_cam, pair.t_exposure_ns, pair.t_pair_ns, pair.velocity_m_s)
         try:
             if len(cams) == 2:
-                tri = triangulate_markers([cameras[c] for c in cams], [T_tri[c] for c in cams],
-                                          [pair.markers[c] for c in cams], method=config.method)
+                views = [cameras[c] for c in cams]
+                if config.method == "midpoint":
+                    corners = stereo_corners(views, [pair.markers[c] for c in cams])
+                tri = triangulate_markers(views, [T_tri[c] for c in cams], [pair.markers[c] for c in cams],
+                                          method=config.method, corners=corners)
             else:
                 tri = triangulate_markers_n([cameras[c] for c in cams], [T_tri[c] for c in cams],
                                             [pair.markers[c] for c in cams], method=config.method)
@@ -136,7 +141,7 @@ def measure_pair(pair: PairInput, *, cameras: dict, gimbals: dict, board: BoardM
             from tracker.angle_refine import remeasure
 
             T_world_cam, tri, pose = remeasure(pair, T_world_cam, tri, pose, cameras=cameras, gimbals=gimbals,
-                                               board=board, config=config)
+                                               board=board, config=config, corners=corners)
     lat["fit"] = ms(t2, clock())
 
     # a pose taken while a gimbal slews fast is smeared and timing-sensitive: the markers are

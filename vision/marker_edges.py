@@ -17,6 +17,11 @@ from scipy.special import ndtr, ndtri
 
 _EDGE_SAMPLES = 16  # profiles per side
 _EDGE_STEPS = 17  # samples per profile
+# fixed sample positions (fractions along a side, offsets across it in reaches)
+_EDGE_T = np.linspace(0.15, 0.85, _EDGE_SAMPLES)
+_PLATEAU_T = np.linspace(0.15, 0.85, 8)
+_EDGE_OFF = np.linspace(-1.0, 1.0, _EDGE_STEPS)[None, :]
+_NEXT = [1, 2, 3, 0]  # the next corner of each corner
 
 
 def _weighted_lines(P: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -31,14 +36,19 @@ def _weighted_lines(P: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return c, np.stack([np.cos(theta), np.sin(theta)], -1)
 
 
-def _row_median(x: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """Median of the valid entries of each row of (L, S) -> (L, 1) (np.nanmedian is 10x slower)."""
-    k = valid.sum(1)
+def _row_median(x: np.ndarray, valid: np.ndarray, at=None) -> np.ndarray:
+    """Median of the valid entries of each row of (L, S) -> (L, 1) (np.nanmedian is 10x slower).
+    ``at``: :func:`_median_at` of ``valid``, when already computed."""
+    rows, lo_i, hi_i, some = _median_at(valid) if at is None else at
     srt = np.sort(np.where(valid, x, np.inf), axis=1)
-    rows = np.arange(len(x))
-    lo = srt[rows, np.maximum((k - 1) // 2, 0)]
-    hi = srt[rows, np.maximum(k // 2, 0)]
-    return np.where(k > 0, (lo + hi) / 2, 0.0)[:, None]
+    return np.where(some, (srt[rows, lo_i] + srt[rows, hi_i]) / 2, 0.0)[:, None]
+
+
+def _median_at(valid: np.ndarray):
+    """Where the row medians of :func:`_row_median` sit for the mask ``valid`` (L, S): (rows,
+    lower index, upper index, row has a valid entry)."""
+    k = valid.sum(1)
+    return np.arange(len(valid)), np.maximum((k - 1) // 2, 0), np.maximum(k // 2, 0), k > 0
 
 
 def _reach(module: np.ndarray) -> np.ndarray:
@@ -48,14 +58,18 @@ def _reach(module: np.ndarray) -> np.ndarray:
 
 def _sides(quads: np.ndarray, cells: int):
     """Per side of each quad: length (M, 4), unit direction and outward normal (M, 4, 2); module (M,) [px]."""
-    vec = quads[:, [1, 2, 3, 0]] - quads
+    nxt = quads[:, _NEXT]
+    vec = nxt - quads
     side = np.sqrt((vec**2).sum(-1))
     d = vec / np.maximum(side, 1e-9)[..., None]
-    n = np.stack([d[..., 1], -d[..., 0]], -1)  # outward normals for clockwise corners (y down)
     # Shoelace area: positive for OpenCV's clockwise order; flip the normals of any other quad.
-    area = (quads[..., 0] * quads[:, [1, 2, 3, 0], 1] - quads[:, [1, 2, 3, 0], 0] * quads[..., 1]).sum(1)
-    n = n * np.where(area < 0, -1.0, 1.0)[:, None, None]
+    area = (quads[..., 0] * nxt[..., 1] - nxt[..., 0] * quads[..., 1]).sum(1)
+    # outward normals (d_y, -d_x) for clockwise corners (y down), times the orientation's sign
+    n = d[..., ::-1] * (np.where(area < 0, -1.0, 1.0)[:, None, None] * _NORMAL_SIGN)
     return side, d, n, side.mean(1) / cells
+
+
+_NORMAL_SIGN = np.array([1.0, -1.0])
 
 
 def _profiles(img, quads, side, d, n, t, off):
@@ -66,10 +80,13 @@ def _profiles(img, quads, side, d, n, t, off):
     """
     P = off.shape[1]
     base = quads[:, :, None, :] + (t[None, None, :, None] * side[..., None, None]) * d[:, :, None, :]
-    pts = base[:, :, :, None, :] + off[:, None, None, :, None] * n[:, :, None, None, :]  # (M,4,S,P,2)
-    mx = pts[..., 0].reshape(-1, P).astype(np.float32)
-    my = pts[..., 1].reshape(-1, P).astype(np.float32)
-    return cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float32), base
+    o = off[:, None, None, :]
+    maps = []
+    for k in (0, 1):  # the sample points' x and y, each computed as base + off * n, then float32
+        m = np.empty(base.shape[:3] + (P,), np.float32)
+        np.add(base[..., k, None], o * n[:, :, None, None, k], out=m, casting="same_kind")
+        maps.append(m.reshape(-1, P))
+    return cv2.remap(img, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float32), base
 
 
 def _intersect(c: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -98,8 +115,8 @@ def _plateau_slope(img: np.ndarray, quads: np.ndarray, cells: int) -> np.ndarray
     P = _EDGE_STEPS
     q = P // 5
     side, d, n, module = _sides(quads, cells)
-    off = np.linspace(-1.0, 1.0, P)[None, :] * _reach(module)[:, None]
-    prof, _ = _profiles(img, quads, side, d, n, np.linspace(0.15, 0.85, 8), off)
+    off = _EDGE_OFF * _reach(module)[:, None]
+    prof, _ = _profiles(img, quads, side, d, n, _PLATEAU_T, off)
     step = np.maximum(prof[:, -q:].mean(1) - prof[:, :q].mean(1), 1.0)
     tail = np.maximum(np.abs(prof[:, -1] - prof[:, -q]), np.abs(prof[:, q - 1] - prof[:, 0])) / step
     return np.median(tail.reshape(len(quads), -1), axis=1)
@@ -126,8 +143,8 @@ def _edge_corners(img: np.ndarray, quads: np.ndarray, cells: int, level: float =
     S, P = _EDGE_SAMPLES, _EDGE_STEPS
     side, d, n, module = _sides(quads, cells)
     reach = _reach(module)
-    off = np.linspace(-1.0, 1.0, P)[None, :] * reach[:, None]  # (M, P) offsets along the normal [px]
-    prof, base = _profiles(img, quads, side, d, n, np.linspace(0.15, 0.85, S), off)
+    off = _EDGE_OFF * reach[:, None]  # (M, P) offsets along the normal [px]
+    prof, base = _profiles(img, quads, side, d, n, _EDGE_T, off)
     q = P // 5
     lo = prof[:, :q].mean(1)
     hi = prof[:, -q:].mean(1)
@@ -135,7 +152,7 @@ def _edge_corners(img: np.ndarray, quads: np.ndarray, cells: int, level: float =
     above = prof >= half[:, None]
     idx = np.argmax(above, axis=1)  # first sample at or above the mid level, from inside out
     rows = np.arange(len(prof))
-    i1 = np.clip(idx, 1, P - 1)
+    i1 = np.minimum(np.maximum(idx, 1), P - 1)  # np.clip's dispatch costs more than the work here
     a, b = prof[rows, i1 - 1], prof[rows, i1]
     step = np.repeat(2 * reach / (P - 1), 4 * S)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -148,11 +165,13 @@ def _edge_corners(img: np.ndarray, quads: np.ndarray, cells: int, level: float =
     c, dirs = _weighted_lines(edge, np.maximum(w, 1e-12))
     for _ in range(2):
         # Drop points more than 3 robust sigmas off their line, refit.
-        r = ((edge - c[:, None, :]) * np.stack([-dirs[:, 1], dirs[:, 0]], -1)[:, None, :]).sum(-1)
-        med = _row_median(r, w > 0)
-        mad = _row_median(np.abs(r - med), w > 0)
-        keep = (w > 0) & (np.abs(r - med) <= np.maximum(3 * 1.4826 * mad, 0.05))
-        if np.array_equal(keep, w > 0):
+        r = ((edge - c[:, None, :]) * (dirs[:, None, ::-1] * _NORMAL_SIGN[::-1])).sum(-1)  # across the line
+        valid = w > 0
+        at = _median_at(valid)
+        med = _row_median(r, valid, at)
+        dev = np.abs(r - med)
+        keep = valid & (dev <= np.maximum(3 * 1.4826 * _row_median(dev, valid, at), 0.05))
+        if np.array_equal(keep, valid):
             break
         w = keep.astype(float)
         c, dirs = _weighted_lines(edge, np.maximum(w, 1e-12))
