@@ -236,3 +236,36 @@ def test_refinement_picks_the_flank_near_the_balance_angle():
     assert abs(e_one[0] - e_one[1]) < 0.02  # the difference is right without it too
     assert abs(np.mean(e_one)) > 0.07, e_one  # the common part is not: ~ b/2 = 0.1 deg
     assert two.cost < one.cost
+
+
+def test_residuals_equal_the_camera_models_projection():
+    """The stacked residuals of both cameras (one projectPoints per camera, the poses from the
+    gimbal's cached pose basis) against CameraModel.project of each corner at the gimbal pose,
+    shifted centres included; a corner behind a camera gives NaN (no residual)."""
+    cams, g, _true, enc_th, pts, T_wb = _scene(3)
+    order = list(g)
+    th = np.array([enc_th[c] for c in order]).ravel()
+    shift = {"cam0": np.array([0.003, -0.001, 0.002]), "cam1": np.array([-0.002, 0.0, 0.001])}
+    pts = dict(pts)
+    P, uv = pts["cam1"]
+    pts["cam1"] = (P[:-3], uv[:-3])  # the cameras see different numbers of corners
+    r, J = pair_residuals_and_jacobian(cams, g, order, th, pts, T_wb, shift)
+    ref = []
+    for k, c in enumerate(order):
+        T_wc = g[c].T_world_cam(th[2 * k], th[2 * k + 1]).copy()
+        T_wc[:3, 3] += shift[c]
+        T_cb = invert_T(T_wc) @ T_wb
+        P, uv = pts[c]
+        ref.append((cams[c].project(P @ T_cb[:3, :3].T + T_cb[:3, 3]) - uv).ravel())
+    ref = np.concatenate(ref)
+    assert r.shape == ref.shape and J.shape == (len(r), 10)
+    assert np.abs(r - ref).max() < 1e-9
+    # a board point behind cam0: its two residuals are NaN, the rest unchanged
+    T_wc0 = g["cam0"].T_world_cam(th[0], th[1])
+    behind = invert_T(T_wb) @ np.r_[T_wc0[:3, 3] - 0.5 * T_wc0[:3, 2] + shift["cam0"], 1.0]
+    P0, uv0 = pts["cam0"]
+    pts["cam0"] = (np.vstack([P0, behind[:3]]), np.vstack([uv0, [800.0, 600.0]]))
+    r2, _ = pair_residuals_and_jacobian(cams, g, order, th, pts, T_wb, shift)
+    n0 = 2 * len(P0)
+    assert np.isnan(r2[n0:n0 + 2]).all() and np.isfinite(np.delete(r2, [n0, n0 + 1])).all()
+    assert np.abs(np.delete(r2, [n0, n0 + 1]) - r).max() < 1e-12

@@ -15,7 +15,7 @@ sys.path.insert(0, str(Path(__file__).parent))  # loop_fakes, whatever the impor
 from loop_fakes import FakeDetector, build, fake_config  # noqa: E402
 
 from tracker.board import _rigid_fit  # noqa: E402
-from tracker.estimation import fast_undistort_normalized, triangulate_markers  # noqa: E402
+from tracker.estimation import fast_undistort_normalized, stereo_corners, triangulate_markers  # noqa: E402
 from tracker.loop import Tracker  # noqa: E402
 from vision.camera import CameraModel  # noqa: E402
 from vision.fit import rigid_transform  # noqa: E402
@@ -51,6 +51,18 @@ def test_midpoint_fast_path_matches_triangulate_pixels():
     np.testing.assert_allclose(fast.corners_world_m.reshape(-1, 3), ref.p_world_m, atol=1e-12, rtol=0)
     np.testing.assert_allclose(fast.ray_gap_m.ravel(), ref.residual, atol=1e-12, rtol=0)
     np.testing.assert_allclose(fast.reproj_err_px.ravel(), ref.reproj_err_px, atol=1e-9, rtol=0)
+    # the refinement's re-triangulation at other poses from the pair's undistorted corners
+    corners = stereo_corners(cams, dets)
+    Ts2 = [look_at([0.01, 0.0, 1.0], target), look_at([4.0, 0.32, 1.2], target)]
+    again = triangulate_markers(cams, Ts2, dets, method="midpoint", corners=corners)
+    ref2 = triangulate_pixels(cams, Ts2, [u.reshape(3, 4, 2)[order].reshape(-1, 2) for u in uv], method="midpoint")
+    np.testing.assert_allclose(again.corners_world_m.reshape(-1, 3), ref2.p_world_m, atol=1e-12, rtol=0)
+    np.testing.assert_allclose(again.reproj_err_px.ravel(), ref2.reproj_err_px, atol=1e-9, rtol=0)
+    # the second camera turned round: the points lie behind it, reprojection error inf (as
+    # CameraModel.project's NaN gave), not OpenCV's mirrored projection
+    behind = [Ts[0], look_at([4.0, 0.3, 1.2], 2 * np.array([4.0, 0.3, 1.2]) - target)]
+    far = triangulate_markers(cams, behind, dets, method="midpoint", corners=corners)
+    assert len(far) == 3 and np.isinf(far.reproj_err_px).all()
 
 
 def test_lean_board_fit_matches_rigid_transform():

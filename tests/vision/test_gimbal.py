@@ -122,3 +122,34 @@ def test_scalar_pose_in_closed_form_equals_the_batched_product_of_exponentials()
     # a quarter turn of the pan axis turns the camera by a quarter turn
     R0, R1 = m.T_gimbal_cam(0.0, 0.0)[:3, :3], m.T_gimbal_cam(np.pi / 2, 0.0)[:3, :3]
     assert np.degrees(np.arccos(np.clip((np.trace(R1 @ R0.T) - 1) / 2, -1, 1))) == pytest.approx(90.0, abs=1e-9)
+
+
+def test_cached_pose_basis_follows_changes_of_the_model():
+    """The scalar pose is a cached bilinear form of the model's numbers: changing an axis in
+    place or replacing an array must change the pose (compared with the batched path)."""
+    m = make_gimbal()
+    before = m.T_world_cam(0.3, -0.2)
+    m.tilt.q_m[1] += 0.02  # in place
+    m.T_world_gimbal = make_T(exp_so3([0.0, 0.0, 0.4]), [1.0, 2.0, 0.5])  # replaced
+    after = m.T_world_cam(0.3, -0.2)
+    assert np.abs(after - before).max() > 0.01
+    assert np.abs(after - m.T_world_cam(np.array([0.3]), np.array([-0.2]))[0]).max() < 1e-12
+
+
+def test_pose_and_axes_are_the_screw_axes_in_the_world():
+    """pose_and_axes: the pose of T_world_cam, and axes (ω, q) such that turning an axis by dθ
+    moves the camera centre by ω × (c - q) dθ (central differences) and turns it about ω."""
+    m = make_gimbal()
+    m.pan.omega = np.array([0.01, -0.02, 1.0]) / np.linalg.norm([0.01, -0.02, 1.0])
+    m.pan.q_m = np.array([0.003, -0.002, 0.01])
+    m.T_world_gimbal = make_T(exp_so3([0.1, -0.2, 0.7]), [1.0, -2.0, 0.5])
+    pan, tilt, h = 0.7, -0.4, 1e-6
+    T, om, q = m.pose_and_axes(pan, tilt)
+    assert np.abs(T - m.T_world_cam(pan, tilt)).max() < 1e-14
+    assert np.allclose(np.linalg.norm(om, axis=1), 1.0, atol=1e-12)
+    for j, (dp, dt) in enumerate(((h, 0.0), (0.0, h))):
+        Tp, Tm = m.T_world_cam(pan + dp, tilt + dt), m.T_world_cam(pan - dp, tilt - dt)
+        dc = (Tp[:3, 3] - Tm[:3, 3]) / (2 * h)
+        assert np.abs(dc - np.cross(om[j], T[:3, 3] - q[j])).max() < 1e-8
+        dR = (Tp[:3, :3] - Tm[:3, :3]) / (2 * h) @ T[:3, :3].T  # [ω]x
+        assert np.abs(np.array([dR[2, 1], dR[0, 2], dR[1, 0]]) - om[j]).max() < 1e-8
