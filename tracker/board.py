@@ -99,8 +99,11 @@ def _rigid_fit(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     U, s, Vt = np.linalg.svd(H)
     if not s[1] > 1e-9 * max(s[0], 1e-300):
         raise ValueError("board fit: the corners are collinear; the rotation is undetermined")
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
-    R = Vt.T @ D @ U.T
+    R = Vt.T @ U.T
+    if np.linalg.det(R) < 0:  # a reflection: flip the axis of the smallest singular value
+        Vt = Vt.copy()
+        Vt[2] = -Vt[2]
+        R = Vt.T @ U.T
     T = np.eye(4)
     T[:3, :3] = R
     T[:3, 3] = cb - R @ ca
@@ -132,11 +135,11 @@ def fit_board(
     model = board.corners_of(ids)
     keep = np.ones(len(ids), dtype=bool)
     rejected: list[int] = []
+    model_pts, world_pts = model.reshape(-1, 3), world.reshape(-1, 3)
     while True:
-        A = model[keep].reshape(-1, 3)
-        B = world[keep].reshape(-1, 3)
-        T = _rigid_fit(A, B)
-        res = np.linalg.norm(apply_T(T, model.reshape(-1, 3)) - world.reshape(-1, 3), axis=-1).reshape(-1, 4)
+        T = _rigid_fit(model[keep].reshape(-1, 3), world[keep].reshape(-1, 3))
+        # the distances of every corner from the fitted model (apply_T and norm, inlined)
+        res = np.sqrt(((model_pts @ T[:3, :3].T + T[:3, 3] - world_pts) ** 2).sum(-1)).reshape(-1, 4)
         worst_per_marker = res.max(axis=1)
         worst_per_marker[~keep] = -1.0
         k = int(np.argmax(worst_per_marker))
