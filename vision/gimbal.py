@@ -116,13 +116,43 @@ class AxisModel:
         return bool(len(self._fc) or self.gear_fourier_ticks)
 
     def ticks_to_rad(self, ticks):
+        if isinstance(ticks, (int, float, np.integer, np.floating)):
+            return self._ticks_to_rad_scalar(float(ticks))
         p = np.asarray(ticks, dtype=float)
         if self._has_error:
             p = p - self.encoder_error_ticks(p)
         return self.sign * (p - self.zero_ticks) * self.rad_per_tick
 
+    def _error_scalar(self, p: float) -> float | None:
+        """:meth:`encoder_error_ticks` of one reading in plain floats, the same terms in the same
+        order (the servo thread converts four readings per cycle at 250 Hz; the array path costs
+        ~10x); None without a model."""
+        w = (2.0 * math.pi / TICKS_PER_MOTOR_TURN) * p
+        err, have = 0.0, False
+        for n, (c, s_) in enumerate(self.encoder_fourier_ticks, 1):
+            err += float(c) * math.cos(n * w) + float(s_) * math.sin(n * w)
+            have = True
+        if self.gear_fourier_ticks:
+            c, s_ = self.gear_fourier_ticks
+            err = err + float(c) * math.cos(w / self.gear_ratio) + float(s_) * math.sin(w / self.gear_ratio)
+            have = True
+        return err if have else None
+
+    def _ticks_to_rad_scalar(self, p: float) -> np.float64:
+        err = self._error_scalar(p)
+        if err is not None:
+            p = p - err
+        return np.float64(self.sign * (p - self.zero_ticks) * self.rad_per_tick)
+
     def rad_to_ticks(self, angle_rad):
         """Inverse of :meth:`ticks_to_rad`, rounded to whole ticks (what a servo accepts)."""
+        if isinstance(angle_rad, (int, float, np.integer, np.floating)):
+            h = float(angle_rad) / (self.sign * self.rad_per_tick) + self.zero_ticks
+            p = h
+            if self._error_scalar(p) is not None:
+                for _ in range(3):  # p - E(p) = h: fixed point, |E'| << 1
+                    p = h + self._error_scalar(p)
+            return np.int64(round(p))  # half to even, as np.rint
         h = np.asarray(angle_rad, dtype=float) / (self.sign * self.rad_per_tick) + self.zero_ticks
         p = h
         for _ in range(3 if self._has_error else 0):  # p - E(p) = h: fixed point, |E'| << 1

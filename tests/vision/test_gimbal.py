@@ -153,3 +153,18 @@ def test_pose_and_axes_are_the_screw_axes_in_the_world():
         assert np.abs(dc - np.cross(om[j], T[:3, 3] - q[j])).max() < 1e-8
         dR = (Tp[:3, :3] - Tm[:3, :3]) / (2 * h) @ T[:3, :3].T  # [ω]x
         assert np.abs(np.array([dR[2, 1], dR[0, 2], dR[1, 0]]) - om[j]).max() < 1e-8
+
+
+@pytest.mark.parametrize("harmonics", [0, 2, 5])
+def test_scalar_tick_conversions_equal_the_array_path(harmonics):
+    """One reading at a time (the servo thread: plain floats) gives the array path's numbers,
+    with the horn's harmonics and the gear's once-per-turn term, both ways."""
+    rng = np.random.default_rng(harmonics)
+    a = AxisModel(1, [0, 0, 1], [0, 0, 0], zero_ticks=123.4, sign=-1, gear_ratio=3.0,
+                  encoder_fourier_ticks=rng.normal(0, 2, (harmonics, 2)).tolist(),
+                  gear_fourier_ticks=rng.normal(0, 1, 2).tolist() if harmonics else [])
+    ticks = rng.integers(-40000, 40000, 500)
+    np.testing.assert_allclose([a.ticks_to_rad(int(t)) for t in ticks], a.ticks_to_rad(ticks.astype(float)),
+                               rtol=1e-15, atol=1e-15)
+    ang = rng.uniform(-3, 3, 500)
+    assert np.array_equal([a.rad_to_ticks(float(x)) for x in ang], a.rad_to_ticks(ang))
