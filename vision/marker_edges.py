@@ -53,7 +53,7 @@ def _median_at(valid: np.ndarray):
 
 def _reach(module: np.ndarray) -> np.ndarray:
     """Half length [px] of the crossing profiles: 0.6 module in and out (border and quiet zone), 1.5-6 px."""
-    return np.clip(0.6 * module, 1.5, 6.0)
+    return np.minimum(np.maximum(0.6 * module, 1.5), 6.0)  # np.clip, without its dispatch cost
 
 
 def _sides(quads: np.ndarray, cells: int):
