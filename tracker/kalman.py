@@ -31,7 +31,6 @@ import threading
 from dataclasses import dataclass
 
 import numpy as np
-from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import KalmanFilter
 from scipy.stats import chi2
 
@@ -61,6 +60,20 @@ class FilterOutput:
     gated: bool = False
     mahalanobis2: float = float("nan")
     initialised: bool = False
+
+
+def _per_axis(blk, order: int) -> np.ndarray:
+    """The (3 order, 3 order) matrix with the (order, order) block ``blk`` (row-major values) on
+    every axis: ``np.kron(blk, np.eye(3))`` for the state [x y z x' y' z' ...]."""
+    M = np.zeros((3 * order, 3 * order))
+    r, c = _AXIS_INDEX[order]
+    M[r, c] = np.repeat(np.asarray(blk, float), 3)
+    return M
+
+
+#: row and column indices of each block entry on each axis, block entries in row-major order
+_AXIS_INDEX = {k: (np.array([3 * a + i for a in range(k) for b in range(k) for i in range(3)]),
+                   np.array([3 * b + i for a in range(k) for b in range(k) for i in range(3)])) for k in (2, 3)}
 
 
 class TipKalman:
@@ -123,15 +136,20 @@ class TipKalman:
     # ------------------------------------------------------------------ model
     def _F(self, dt: float) -> np.ndarray:
         if self.order == 2:
-            blk = np.array([[1.0, dt], [0.0, 1.0]])
+            blk = (1.0, dt, 0.0, 1.0)
         else:
-            blk = np.array([[1.0, dt, 0.5 * dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
-        return np.kron(blk, np.eye(3))
+            blk = (1.0, dt, 0.5 * dt * dt, 0.0, 1.0, dt, 0.0, 0.0, 1.0)
+        return _per_axis(blk, self.order)  # np.kron(blk, np.eye(3)), without kron's ~40 us
 
     def _Q(self, dt: float) -> np.ndarray:
-        return Q_discrete_white_noise(
-            dim=self.order, dt=dt, var=self.max_accel_m_s2**2 * self.q_scale, block_size=3, order_by_dim=False
-        )
+        # filterpy's Q_discrete_white_noise(order, dt, var, block_size=3, order_by_dim=False), the
+        # same terms, without its per-entry block assembly (called for every prediction)
+        var = self.max_accel_m_s2**2 * self.q_scale
+        if self.order == 2:
+            q = (.25 * dt**4, .5 * dt**3, .5 * dt**3, dt**2)
+        else:
+            q = (.25 * dt**4, .5 * dt**3, .5 * dt**2, .5 * dt**3, dt**2, dt, .5 * dt**2, dt, 1)
+        return _per_axis(np.array(q, float) * var, self.order)
 
     @property
     def has_track(self) -> bool:

@@ -134,3 +134,18 @@ def test_adaptive_filter_is_no_worse_than_the_raw_measurement(seed):
     raw = float(np.sqrt(np.mean(np.sum((z - truth) ** 2, 1))))
     assert rms(2.0, True) <= raw  # the loop's bound (FilterConfig): the filter smooths
     assert rms(0.5, True) < 0.8 * rms(0.5, False)  # a bound too low: the innovations widen it
+
+
+@pytest.mark.parametrize("model", ["cv", "ca"])
+def test_transition_and_process_noise_equal_filterpys(model):
+    """The filter's F and Q, built per axis without np.kron and filterpy's block assembly, are
+    filterpy's Q_discrete_white_noise (order_by_dim=False) and kron(block, I3), entry for entry."""
+    from filterpy.common import Q_discrete_white_noise
+
+    k = TipKalman(model, max_accel_m_s2=3.0, meas_sigma_m=0.001)
+    for dt in (0.0, 0.01, 0.0333, 0.2, -0.005, 1.5):
+        blk = [[1.0, dt], [0.0, 1.0]] if k.order == 2 else [[1.0, dt, 0.5 * dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]]
+        assert np.array_equal(k._F(dt), np.kron(np.array(blk), np.eye(3)))
+        Q = Q_discrete_white_noise(dim=k.order, dt=dt, var=k.max_accel_m_s2**2 * k.q_scale, block_size=3,
+                                   order_by_dim=False)
+        assert np.array_equal(k._Q(dt), Q)
