@@ -66,7 +66,7 @@ def _sides(quads: np.ndarray, cells: int):
     area = (quads[..., 0] * nxt[..., 1] - nxt[..., 0] * quads[..., 1]).sum(1)
     # outward normals (d_y, -d_x) for clockwise corners (y down), times the orientation's sign
     n = d[..., ::-1] * (np.where(area < 0, -1.0, 1.0)[:, None, None] * _NORMAL_SIGN)
-    return side, d, n, side.mean(1) / cells
+    return side, d, n, side.sum(1) / 4 / cells  # .mean(1): the same division, less dispatch
 
 
 _NORMAL_SIGN = np.array([1.0, -1.0])
@@ -117,9 +117,12 @@ def _plateau_slope(img: np.ndarray, quads: np.ndarray, cells: int) -> np.ndarray
     side, d, n, module = _sides(quads, cells)
     off = _EDGE_OFF * _reach(module)[:, None]
     prof, _ = _profiles(img, quads, side, d, n, _PLATEAU_T, off)
-    step = np.maximum(prof[:, -q:].mean(1) - prof[:, :q].mean(1), 1.0)
+    step = np.maximum(prof[:, -q:].sum(1) / q - prof[:, :q].sum(1) / q, 1.0)  # the means
     tail = np.maximum(np.abs(prof[:, -1] - prof[:, -q]), np.abs(prof[:, q - 1] - prof[:, 0])) / step
-    return np.median(tail.reshape(len(quads), -1), axis=1)
+    # np.median per row (finite values; its NaN handling and partition dispatch cost more here)
+    srt = np.sort(tail.reshape(len(quads), -1), axis=1)
+    k = srt.shape[1]
+    return srt[:, k // 2] if k % 2 else (srt[:, k // 2 - 1] + srt[:, k // 2]) / 2
 
 
 def _edge_corners(img: np.ndarray, quads: np.ndarray, cells: int, level: float = 0.5,
@@ -146,8 +149,8 @@ def _edge_corners(img: np.ndarray, quads: np.ndarray, cells: int, level: float =
     off = _EDGE_OFF * reach[:, None]  # (M, P) offsets along the normal [px]
     prof, base = _profiles(img, quads, side, d, n, _EDGE_T, off)
     q = P // 5
-    lo = prof[:, :q].mean(1)
-    hi = prof[:, -q:].mean(1)
+    lo = prof[:, :q].sum(1) / q  # the means of the ends (float32, as .mean: the same rounding)
+    hi = prof[:, -q:].sum(1) / q
     half = lo + level * (hi - lo)
     above = prof >= half[:, None]
     idx = np.argmax(above, axis=1)  # first sample at or above the mid level, from inside out
