@@ -13,6 +13,7 @@ The bus is anything with the :class:`hardware.dynamixel.DynamixelBus` interface
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -44,7 +45,7 @@ class GimbalState:
 
     @property
     def ok(self) -> bool:
-        return np.isfinite(self.pan_rad) and np.isfinite(self.tilt_rad)
+        return math.isfinite(self.pan_rad) and math.isfinite(self.tilt_rad)  # 250 Hz: np.isfinite costs 10x
 
 
 def _axis_velocity(axis, units) -> float:
