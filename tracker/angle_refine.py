@@ -52,7 +52,7 @@ def angle_prior_sigma_rad(axis, *, unmodelled_rad: float = np.radians(0.03)) -> 
     # the horn's harmonics and, where the rig file has it, the gimbal gear's once-per-turn term
     enc = [float(v) for v in np.ravel(axis.encoder_fourier_sigma_ticks)]
     enc += [float(v) for v in np.ravel(getattr(axis, "gear_fourier_sigma_ticks", []))]
-    enc_rad = math.sqrt(math.fsum(v * v for v in enc)) * axis.rad_per_tick
+    enc_rad = math.sqrt(sum(v * v for v in enc)) * axis.rad_per_tick
     ticks = axis.rad_per_tick * math.sqrt(1 / 12 + 2 / 3)
     return math.sqrt(enc_rad**2 + ticks**2 + (axis.backlash_sigma_rad / 2) ** 2 + unmodelled_rad**2)
 
@@ -118,8 +118,9 @@ def pair_residuals_and_jacobian(cameras: dict, gimbals: dict, cams: list, th: np
     (``projectPoints`` of the camera-frame points: its derivative by ``tvec``); the gimbal's is the
     screw axes' (a point moves by ω × (p - q) per radian about an axis through q).
 
-    One ``projectPoints`` per camera; everything else on all cameras' rows at once (a few
-    dozen corners per camera: the cost is the number of NumPy calls, not the arithmetic)."""
+    One ``projectPoints`` per camera into one preallocated Jacobian, cross products as matrix
+    products, the board's columns for all cameras' rows at once (a few dozen corners per camera:
+    the cost is the number of NumPy calls, not the arithmetic)."""
     R_b, t_b = T_world_board[:3, :3], T_world_board[:3, 3]
     ns = [len(board_points[c][0]) for c in cams]
     a = np.concatenate([board_points[c][0] for c in cams]) @ R_b.T  # board points rotated into the world

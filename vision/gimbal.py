@@ -149,7 +149,7 @@ class AxisModel:
         if isinstance(angle_rad, (int, float, np.integer, np.floating)):
             h = float(angle_rad) / (self.sign * self.rad_per_tick) + self.zero_ticks
             p = h
-            if self._error_scalar(p) is not None:
+            if len(self.encoder_fourier_ticks) or len(self.gear_fourier_ticks):
                 for _ in range(3):  # p - E(p) = h: fixed point, |E'| << 1
                     p = h + self._error_scalar(p)
             return np.int64(round(p))  # half to even, as np.rint
@@ -227,8 +227,8 @@ class GimbalModel:
         the (9, 16) bases of T_gimbal_cam and T_world_cam and the (3, 12) basis of the
         axes of :meth:`pose_and_axes` in (1, c1, s1)."""
         pan, tilt = self.pan, self.tilt
-        key = (pan.omega.tobytes(), pan.q_m.tobytes(), tilt.omega.tobytes(), tilt.q_m.tobytes(),
-               self.M_gimbal_cam.tobytes(), self.T_world_gimbal.tobytes())
+        key = tuple(np.asarray(v, float).tobytes() for v in (pan.omega, pan.q_m, tilt.omega, tilt.q_m,
+                                                               self.M_gimbal_cam, self.T_world_gimbal))
         cached = self.__dict__.get("_pose_basis")
         if cached is not None and cached[0] == key:
             return cached[1]
