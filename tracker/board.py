@@ -8,6 +8,7 @@ marker corners and ``tip_point_m``), ``world``. Units: m.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -50,9 +51,19 @@ class BoardModel:
         return cls(ids=ids, corners_board_m=corners, tip_point_m=np.asarray(board.tip_point_m, float).reshape(3),
                    tracked_id=int(tracked), dictionary=str(getattr(board, "dictionary", "DICT_4X4_250")))
 
+    @cached_property
+    def _row_of(self) -> dict[int, int]:
+        return {int(i): k for k, i in enumerate(self.ids.tolist())}
+
     def corners_of(self, ids: np.ndarray) -> np.ndarray:
-        idx = {int(i): k for k, i in enumerate(self.ids)}
-        return self.corners_board_m[[idx[int(i)] for i in ids]]
+        idx = self._row_of
+        return self.corners_board_m[[idx[i] for i in np.asarray(ids).tolist()]]
+
+    def on_board(self, ids: np.ndarray) -> np.ndarray:
+        """Boolean mask of ``ids`` that are this board's markers (``np.isin`` costs ~20 us per call
+        on the hot path; a handful of ids are looked up in a dict)."""
+        idx = self._row_of
+        return np.array([i in idx for i in np.asarray(ids).tolist()], dtype=bool)
 
     @property
     def centre_m(self) -> np.ndarray:
@@ -88,8 +99,11 @@ def _rigid_fit(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     U, s, Vt = np.linalg.svd(H)
     if not s[1] > 1e-9 * max(s[0], 1e-300):
         raise ValueError("board fit: the corners are collinear; the rotation is undetermined")
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
-    R = Vt.T @ D @ U.T
+    R = Vt.T @ U.T
+    if np.linalg.det(R) < 0:  # a reflection: flip the axis of the smallest singular value
+        Vt = Vt.copy()
+        Vt[2] = -Vt[2]
+        R = Vt.T @ U.T
     T = np.eye(4)
     T[:3, :3] = R
     T[:3, 3] = cb - R @ ca
@@ -113,7 +127,7 @@ def fit_board(
 
     Returns None when fewer than ``min_markers`` markers of the board were triangulated.
     """
-    on_board = np.isin(markers.ids, board.ids)
+    on_board = board.on_board(markers.ids)
     ids = markers.ids[on_board]
     if len(ids) < max(1, min_markers):
         return None
@@ -121,11 +135,11 @@ def fit_board(
     model = board.corners_of(ids)
     keep = np.ones(len(ids), dtype=bool)
     rejected: list[int] = []
+    model_pts, world_pts = model.reshape(-1, 3), world.reshape(-1, 3)
     while True:
-        A = model[keep].reshape(-1, 3)
-        B = world[keep].reshape(-1, 3)
-        T = _rigid_fit(A, B)
-        res = np.linalg.norm(apply_T(T, model.reshape(-1, 3)) - world.reshape(-1, 3), axis=-1).reshape(-1, 4)
+        T = _rigid_fit(model[keep].reshape(-1, 3), world[keep].reshape(-1, 3))
+        # the distances of every corner from the fitted model (apply_T and norm, inlined)
+        res = np.sqrt(((model_pts @ T[:3, :3].T + T[:3, 3] - world_pts) ** 2).sum(-1)).reshape(-1, 4)
         worst_per_marker = res.max(axis=1)
         worst_per_marker[~keep] = -1.0
         k = int(np.argmax(worst_per_marker))
