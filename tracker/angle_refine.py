@@ -92,9 +92,10 @@ def refine_pair_angles(cameras: dict, gimbals: dict, angles_rad: dict, board_poi
         cov = np.linalg.inv(J.T @ J)
     except np.linalg.LinAlgError:
         cov = np.linalg.pinv(J.T @ J)
-    sd = np.sqrt(np.maximum(np.diag(cov)[:4], 0.0))
+    na = len(th0)
+    sd = np.sqrt(np.maximum(np.diag(cov)[:na], 0.0))
     n_pts = sum(len(board_points[c][0]) for c in cams)
-    ang = th0 + x[:4]
+    ang = th0 + x[:na]
     return RefinedAngles(
         angles_rad={c: (float(ang[2 * k]), float(ang[2 * k + 1])) for k, c in enumerate(cams)},
         sigma_rad={c: (float(sd[2 * k]), float(sd[2 * k + 1])) for k, c in enumerate(cams)},
@@ -113,7 +114,7 @@ def pair_residuals_and_jacobian(cameras: dict, gimbals: dict, cams: list, th: np
                                 T_world_board: np.ndarray, shift: dict) -> tuple[np.ndarray, np.ndarray]:
     """Image residuals [px] (2 N,) of every board corner in every camera at the angles ``th``
     (pan, tilt per camera, in ``cams`` order) and the board pose, and their analytic Jacobian
-    (2 N, 4 + 6) with respect to the four angles and the board's left increment (rotation
+    (2 N, 2 C + 6) with respect to the 2 C angles of C cameras and the board's left increment (rotation
     vector, then translation, world frame). The projection's Jacobian is OpenCV's
     (``projectPoints`` of the camera-frame points: its derivative by ``tvec``); the gimbal's is the
     screw axes' (a point moves by ω × (p - q) per radian about an axis through q).
@@ -126,7 +127,8 @@ def pair_residuals_and_jacobian(cameras: dict, gimbals: dict, cams: list, th: np
     a = np.concatenate([board_points[c][0] for c in cams]) @ R_b.T  # board points rotated into the world
     p_w = a + t_b
     n = len(a)
-    J = np.zeros((n, 2, 10))
+    na = 2 * len(cams)
+    J = np.zeros((n, 2, na + 6))
     e = np.empty((n, 2))
     z = np.empty(n)
     i = 0
@@ -139,7 +141,7 @@ def pair_residuals_and_jacobian(cameras: dict, gimbals: dict, cams: list, th: np
         cam = cameras[c]
         proj, J_cv = cv2.projectPoints(p_c, _ZERO3, _ZERO3, cam.K, cam.dist)
         G = (J_cv[:, 3:6] @ R_wc.T).reshape(-1, 2, 3)  # d uv / d p_world
-        J[i:j, :, 7:10] = G
+        J[i:j, :, na + 3:] = G
         # this camera's pan and tilt: the camera turns, the points turn back by ω × (p - q)
         W = (om @ _LEVI_CIVITA).reshape(2, 3, 3)  # [ω]x of each axis
         V = pw @ W.transpose(0, 2, 1) - np.einsum("akm,am->ak", W, q)[:, None, :]  # (2 axes, n, 3)
@@ -149,17 +151,18 @@ def pair_residuals_and_jacobian(cameras: dict, gimbals: dict, cams: list, th: np
         i = j
     # board increment: d p_w = w × a + dt, so d uv_i / dw = a × g_i for each row g_i of G
     S = (a @ _LEVI_CIVITA).reshape(n, 3, 3)  # [a]x per row
-    J[:, :, 4:7] = np.matmul(J[:, :, 7:10], S.transpose(0, 2, 1))  # g^T [a]x^T = (a × g)^T
+    J[:, :, na:na + 3] = np.matmul(J[:, :, na + 3:], S.transpose(0, 2, 1))  # g^T [a]x^T = (a × g)^T
     e[z <= 0] = np.nan  # behind the camera: no residual (weight 0)
-    return e.ravel(), J.reshape(2 * n, 10)
+    return e.ravel(), J.reshape(2 * n, na + 6)
 
 
 def _gauss_newton(cameras, gimbals, cams, th0, sig, board_points, T_wb0, shift, *, sigma_px, f_scale, max_iter):
     """Iteratively reweighted Gauss-Newton on the MAP problem (the soft-L1 loss of the image
     residuals as IRLS weights, as SciPy's; the angle prior Gaussian). Returns (x, T_world_board,
     image residuals [px], the weighted Jacobian whose J^T J is the information at the solution)."""
-    prior = np.zeros((4, 10))
-    prior[:, :4] = np.diag(1.0 / sig)
+    na = len(th0)
+    prior = np.zeros((na, na + 6))
+    prior[:, :na] = np.diag(1.0 / sig)
 
     def system(x, T_wb):
         r, J = pair_residuals_and_jacobian(cameras, gimbals, cams, th0 + x, board_points, T_wb, shift)
@@ -167,23 +170,23 @@ def _gauss_newton(cameras, gimbals, cams, th0, sig, board_points, T_wb0, shift, 
         fin = np.isfinite(r)
         z = np.where(fin, r, 0.0) / sigma_px
         w = np.where(fin, (1.0 + (z / f_scale) ** 2) ** -0.25, 0.0)  # sqrt of soft-L1's rho'
-        Jw, rw = np.empty((n + 4, 10)), np.empty(n + 4)
+        Jw, rw = np.empty((n + na, na + 6)), np.empty(n + na)
         np.multiply(J, (w / sigma_px)[:, None], out=Jw[:n])
         Jw[n:] = prior
         np.multiply(z, w, out=rw[:n])
         rw[n:] = x / sig
         return r, Jw, rw
 
-    x = np.zeros(4)
+    x = np.zeros(na)
     T_wb = np.array(T_wb0, float)
     for _ in range(max_iter):
         _r, Jw, rw = system(x, T_wb)
         scale = 1.0 / np.linalg.norm(Jw, axis=0)  # columns in rad, rad and m: equilibrate the normal equations
         Js = Jw * scale
         step = np.linalg.solve(Js.T @ Js, -(Js.T @ rw)) * scale
-        x = x + step[:4]
-        T_wb = make_T(cv2.Rodrigues(step[4:7])[0] @ T_wb[:3, :3], T_wb[:3, 3] + step[7:10])
-        if np.all(np.abs(step[:4]) < 1e-3 * sig) and np.linalg.norm(step[4:]) < 1e-7:
+        x = x + step[:na]
+        T_wb = make_T(cv2.Rodrigues(step[na:na + 3])[0] @ T_wb[:3, :3], T_wb[:3, 3] + step[na + 3:])
+        if np.all(np.abs(step[:na]) < 1e-3 * sig) and np.linalg.norm(step[na:]) < 1e-7:
             break
     r, Jw, _rw = system(x, T_wb)
     z = np.where(np.isfinite(r), r, 0.0) / sigma_px
@@ -194,9 +197,10 @@ def _gauss_newton(cameras, gimbals, cams, th0, sig, board_points, T_wb0, shift, 
 def _scipy_fit(cameras, gimbals, cams, th0, sig, board_points, T_wb0, shift, *, sigma_px, f_scale, max_nfev):
     """The reference solver: SciPy's robust least squares, numerical Jacobian."""
     R0, t0 = T_wb0[:3, :3], T_wb0[:3, 3]
+    na = len(th0)
 
     def board(x):
-        return make_T(exp_so3(x[4:7]) @ R0, t0 + x[7:10])
+        return make_T(exp_so3(x[na:na + 3]) @ R0, t0 + x[na + 3:])
 
     def resid(x):
         T_wb = board(x)
@@ -207,13 +211,13 @@ def _scipy_fit(cameras, gimbals, cams, th0, sig, board_points, T_wb0, shift, *, 
             T_cb = invert_T(T_wc) @ T_wb
             P, uv = board_points[c]
             out.append(((cameras[c].project(P @ T_cb[:3, :3].T + T_cb[:3, 3]) - uv) / sigma_px).ravel())
-        out.append(x[:4] / sig)
+        out.append(x[:na] / sig)
         return np.nan_to_num(np.concatenate(out), nan=1e3)
 
-    res = least_squares(resid, np.zeros(10), loss="soft_l1", f_scale=f_scale, max_nfev=max_nfev,
+    res = least_squares(resid, np.zeros(na + 6), loss="soft_l1", f_scale=f_scale, max_nfev=max_nfev,
                         x_scale=np.r_[sig, [1e-3] * 3, [1e-3] * 3])
-    n2 = len(res.fun) - 4
-    return res.x[:4], board(res.x), res.fun[:n2] * sigma_px, res.jac, res.cost
+    n2 = len(res.fun) - na
+    return res.x[:na], board(res.x), res.fun[:n2] * sigma_px, res.jac, res.cost
 
 
 def balance_flank_alternative(gimbal, tilt_rad: float, band_rad: float,

@@ -27,11 +27,13 @@ def _board_points(n=6, pitch=0.06, size=0.045):
     return np.array(out, float)
 
 
-def _scene(seed):
+def _scene(seed, n_cams=2):
     rng = np.random.default_rng(seed)
     cam = cs.camera()
     g = {"cam0": cs.gimbal_in_world([-1.5, -6.0, 0.0], 0.0, servo_ids=(1, 2)),
-         "cam1": cs.gimbal_in_world([1.5, -6.0, 0.0], 0.0, servo_ids=(3, 4))}
+         "cam1": cs.gimbal_in_world([1.5, -6.0, 0.0], 0.0, servo_ids=(3, 4)),
+         "cam2": cs.gimbal_in_world([0.2, -6.5, 0.9], 0.0, servo_ids=(5, 6))}
+    g = dict(list(g.items())[:n_cams])
     target = np.array([0.0, 0.0, 1.2])
     T_wb = make_T(exp_so3([np.pi / 2 + 0.2, 0.1, 0.0]), target)  # the board facing the cameras
     P = _board_points()
@@ -269,3 +271,36 @@ def test_residuals_equal_the_camera_models_projection():
     n0 = 2 * len(P0)
     assert np.isnan(r2[n0:n0 + 2]).all() and np.isfinite(np.delete(r2, [n0, n0 + 1])).all()
     assert np.abs(np.delete(r2, [n0, n0 + 1]) - r).max() < 1e-12
+
+
+def test_three_cameras_jacobian_and_both_solvers():
+    """N gimbal cameras (issue 15's rigs): 2 N angles and the board; the analytic Jacobian
+    against central differences and the live solver against the SciPy reference."""
+    cams, g, true_th, enc_th, pts, T_wb = _scene(5, n_cams=3)
+    order = list(g)
+    th = np.array([enc_th[c] for c in order]).ravel()
+    shift = {c: np.zeros(3) for c in order}
+    na = 2 * len(order)
+
+    def resid(d):
+        T = make_T(exp_so3(d[na:na + 3]) @ T_wb[:3, :3], T_wb[:3, 3] + d[na + 3:])
+        return pair_residuals_and_jacobian(cams, g, order, th + d[:na], pts, T, shift)[0]
+
+    r, J = pair_residuals_and_jacobian(cams, g, order, th, pts, T_wb, shift)
+    assert J.shape == (len(r), na + 6)
+    h = 1e-6
+    J_num = np.column_stack([(resid(h * e) - resid(-h * e)) / (2 * h) for e in np.eye(na + 6)])
+    assert np.abs(J - J_num).max() < 1e-5 * np.abs(J_num).max()
+    sig = {c: (np.radians(0.06), np.radians(0.06)) for c in g}
+    fast = refine_pair_angles(cams, g, enc_th, pts, T_wb, sigma_rad=sig)
+    ref = refine_pair_angles(cams, g, enc_th, pts, T_wb, sigma_rad=sig, solver="scipy", max_nfev=200)
+    assert set(fast.angles_rad) == set(order) and fast.n_points == sum(len(pts[c][0]) for c in order)
+    for c in g:
+        d = np.subtract(fast.angles_rad[c], ref.angles_rad[c])
+        assert np.all(np.abs(d) < 0.3 * np.asarray(fast.sigma_rad[c])), (c, np.degrees(d))
+    # the third view adds information: the differential errors shrink as with two cameras
+    e = {c: np.subtract(fast.angles_rad[c], true_th[c]) for c in g}
+    e0 = {c: np.subtract(enc_th[c], true_th[c]) for c in g}
+    after = np.linalg.norm([e["cam0"] - e["cam1"], e["cam2"] - e["cam1"]])
+    before = np.linalg.norm([e0["cam0"] - e0["cam1"], e0["cam2"] - e0["cam1"]])
+    assert after < 0.25 * before + np.radians(0.003), (np.degrees(before), np.degrees(after))
