@@ -276,10 +276,9 @@ def remeasure(pair, T_world_cam: dict, tri, pose, *, cameras: dict, gimbals: dic
     pose), unchanged when the refinement has too few markers or does not converge. ``corners``:
     the pair's :class:`tracker.estimation.StereoCorners` if the first triangulation made them."""
     from tracker.board import fit_board
-    from tracker.estimation import triangulate_markers
-    from tracker.measure import motion_compensated
+    from tracker.measure import motion_compensated, triangulate_views
 
-    cams = list(cameras)
+    cams = [c for c in cameras if c in T_world_cam]  # the views with a pose (fresh encoders)
     shift = None
     if config.motion_compensation and pair.velocity_m_s is not None:
         shift = {c: -np.asarray(pair.velocity_m_s, float) * ((pair.t_exposure_ns[c] - pair.t_pair_ns) * 1e-9) for c in cams}
@@ -294,8 +293,8 @@ def remeasure(pair, T_world_cam: dict, tri, pose, *, cameras: dict, gimbals: dic
     T_tri = T_new
     if config.motion_compensation and pair.velocity_m_s is not None:
         T_tri = motion_compensated(T_new, pair.t_exposure_ns, pair.t_pair_ns, pair.velocity_m_s)
-    tri2 = triangulate_markers([cameras[c] for c in cams], [T_tri[c] for c in cams],
-                               [pair.markers[c] for c in cams], method=config.method, corners=corners)
+    tri2 = triangulate_views(cameras, T_tri, pair.markers, cams, config.method,
+                             corners=corners if len(cams) == 2 else None)
     pose2 = fit_board(board, tri2) if len(tri2) else None
     if pose2 is None or pose2.rms_m > config.max_fit_rms_m:
         return T_world_cam, tri, pose

@@ -49,7 +49,7 @@ from tracker.measure import PairInput, PairMeasurement, measure_pair, rig_for_mo
 from tracker.play import PlayModel
 from tracker.roi import RoiPredictor, profile_limits
 from tracker.servo_io import ServoIO
-from tracker.sync import EncoderHistory, FramePairer, stamp_offsets_ns
+from tracker.sync import EncoderHistory, FramePairer, group_tolerance_ns, stamp_offsets_ns
 from tracker.types import StereoResult, TrackerStats
 
 log = logging.getLogger(__name__)
@@ -104,7 +104,7 @@ class Tracker:
                                           max_gap_ns=int(m.max_interp_gap_s * 1e9))
                         for g in self.gimbal_names}
         self.track = TipTrack(cfg.filter)
-        self.pairer = FramePairer(self.camera_names, tolerance_ns=int(cfg.frame_period_s * 1e9 / 2))
+        self.pairer = FramePairer(self.camera_names, tolerance_ns=group_tolerance_ns(cfg.frame_period_s, len(self.camera_names)))
         self._last_seen_ns = {c: None for c in self.camera_names}
 
         self.faults = Faults()

@@ -115,15 +115,9 @@ def measure_pair(pair: PairInput, *, cameras: dict, gimbals: dict, board: BoardM
         if config.motion_compensation and pair.velocity_m_s is not None:
             T_tri = motion_compensated(T_world_cam, pair.t_exposure_ns, pair.t_pair_ns, pair.velocity_m_s)
         try:
-            if len(cams) == 2:
-                views = [cameras[c] for c in cams]
-                if config.method == "midpoint":
-                    corners = stereo_corners(views, [pair.markers[c] for c in cams])
-                tri = triangulate_markers(views, [T_tri[c] for c in cams], [pair.markers[c] for c in cams],
-                                          method=config.method, corners=corners)
-            else:
-                tri = triangulate_markers_n([cameras[c] for c in cams], [T_tri[c] for c in cams],
-                                            [pair.markers[c] for c in cams], method=config.method)
+            if len(cams) == 2 and config.method == "midpoint":
+                corners = stereo_corners([cameras[c] for c in cams], [pair.markers[c] for c in cams])
+            tri = triangulate_views(cameras, T_tri, pair.markers, cams, config.method, corners=corners)
         except Exception as exc:
             log.debug("triangulation failed: %s", exc)
     t2 = clock()
@@ -156,6 +150,16 @@ def measure_pair(pair: PairInput, *, cameras: dict, gimbals: dict, board: BoardM
         # from 3D instead of searching. Never reported as a measured tip.
         mono = mono_tip(pair.markers, T_world_cam, cameras, board)
     return PairMeasurement(T_world_cam, fast, tri, pose, mono, events, lat)
+
+
+def triangulate_views(cameras: dict, T_world_cam: dict, markers: dict, cams: list, method: str, *, corners=None):
+    """The markers of the views ``cams``: the two-view path for a pair (``corners``: its
+    :class:`tracker.estimation.StereoCorners`, if made), :func:`triangulate_markers_n` for more."""
+    if len(cams) == 2:
+        return triangulate_markers([cameras[c] for c in cams], [T_world_cam[c] for c in cams],
+                                   [markers[c] for c in cams], method=method, corners=corners)
+    return triangulate_markers_n([cameras[c] for c in cams], [T_world_cam[c] for c in cams],
+                                 [markers[c] for c in cams], method=method)
 
 
 def triangulate_markers_n(cameras: list, T_world_cams: list, detections: list, method: str = "midpoint",

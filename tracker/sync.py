@@ -178,6 +178,13 @@ class EncoderHistory:
             return int(np.diff(t).max())
 
 
+def group_tolerance_ns(frame_period_s: float, n_cameras: int) -> int:
+    """Largest exposure spread of a group of free-running cameras: the nearest frames of N
+    cameras at one rate span at most (N - 1) / N of a period (half a period for a pair); the
+    exposures are motion-compensated to the group's time."""
+    return int(frame_period_s * 1e9 * (n_cameras - 1) / n_cameras)
+
+
 @dataclass(frozen=True)
 class PairingStats:
     paired: int

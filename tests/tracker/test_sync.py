@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tracker.sync import EncoderHistory, FramePairer
+from tracker.sync import EncoderHistory, FramePairer, group_tolerance_ns
 from tracker.types import EncoderSample
 
 
@@ -201,3 +201,26 @@ def test_pairer_rejects_unknown_camera():
     p = FramePairer(["a", "b"], tolerance_ns=10)
     with pytest.raises(ValueError, match="unknown camera 'c'"):
         p.push(_F("c", 1))
+
+
+@pytest.mark.parametrize("n_cameras", [2, 3, 4])
+def test_free_running_cameras_at_any_phases_are_grouped(n_cameras):
+    # the four-gimbal virtual rig's phases: 0, 5, 10 and 26 ms at 30 Hz (no group spans half a
+    # period); random phases for every count of cameras
+    period = 33_366_667
+    phase_sets = [np.array([0, 5_000_000, 10_000_000, 26_000_000][:n_cameras])]
+    rng = np.random.default_rng(n_cameras)
+    phase_sets += [rng.uniform(0, period, n_cameras).astype(int) for _ in range(20)]
+    tol = group_tolerance_ns(period * 1e-9, n_cameras)
+    assert tol < period  # one frame per camera in a group
+    for phases in phase_sets:
+        cams = [f"cam{k}" for k in range(n_cameras)]
+        p = FramePairer(cams, tolerance_ns=tol)
+        groups = []
+        for i in range(30):
+            for k in np.argsort(phases):
+                groups += p.push(_F(cams[k], int(i * period + phases[k]), i))
+        assert len(groups) >= 28, (phases, len(groups))
+        for g in groups:
+            t = [f.t_exposure_ns for f in g]
+            assert max(t) - min(t) <= tol
