@@ -370,6 +370,8 @@ def test_torque_off_after_signal_when_the_process_owner_unwinds(sig):
     port = sim.start()
     script = textwrap.dedent(f"""
         import atexit, signal, sys, time
+        # Ctrl-C as in a terminal: a child of a background job starts with SIGINT ignored (POSIX)
+        signal.signal(signal.SIGINT, signal.default_int_handler)
         from hardware.dynamixel import DynamixelBus
         registered = []
         atexit.register = lambda fn, *a, **k: registered.append(fn)

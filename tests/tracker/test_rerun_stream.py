@@ -399,7 +399,9 @@ def test_sigint_leaves_a_readable_recording(tmp_path):
     path = tmp_path / "sigint.rrd"
     ready = tmp_path / "ready"
     script = f"""
-import sys, time, pathlib, dataclasses
+import sys, time, pathlib, dataclasses, signal
+# Ctrl-C as in a terminal: a child of a background job starts with SIGINT ignored (POSIX)
+signal.signal(signal.SIGINT, signal.default_int_handler)
 sys.path.insert(0, {str(Path(__file__).parent)!r})
 from test_rerun_stream import _results
 from tracker.rerun_stream import RerunPublisher
