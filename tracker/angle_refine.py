@@ -293,8 +293,7 @@ def remeasure(pair, T_world_cam: dict, tri, pose, *, cameras: dict, gimbals: dic
     T_tri = T_new
     if config.motion_compensation and pair.velocity_m_s is not None:
         T_tri = motion_compensated(T_new, pair.t_exposure_ns, pair.t_pair_ns, pair.velocity_m_s)
-    tri2 = triangulate_views(cameras, T_tri, pair.markers, cams, config.method,
-                             corners=corners if len(cams) == 2 else None)
+    tri2 = triangulate_views(cameras, T_tri, pair.markers, cams, config.method, corners=corners)
     pose2 = fit_board(board, tri2) if len(tri2) else None
     if pose2 is None or pose2.rms_m > config.max_fit_rms_m:
         return T_world_cam, tri, pose

@@ -123,26 +123,21 @@ class AxisModel:
             p = p - self.encoder_error_ticks(p)
         return self.sign * (p - self.zero_ticks) * self.rad_per_tick
 
-    def _error_scalar(self, p: float) -> float | None:
+    def _error_scalar(self, p: float) -> float:
         """:meth:`encoder_error_ticks` of one reading in plain floats, the same terms in the same
         order (the servo thread converts four readings per cycle at 250 Hz; the array path costs
-        ~10x); None without a model."""
+        ~10x); 0.0 without a model."""
         w = (2.0 * math.pi / TICKS_PER_MOTOR_TURN) * p
-        err, have = 0.0, False
+        err = 0.0
         for n, (c, s_) in enumerate(self.encoder_fourier_ticks, 1):
             err += float(c) * math.cos(n * w) + float(s_) * math.sin(n * w)
-            have = True
         if self.gear_fourier_ticks:
             c, s_ = self.gear_fourier_ticks
             err = err + float(c) * math.cos(w / self.gear_ratio) + float(s_) * math.sin(w / self.gear_ratio)
-            have = True
-        return err if have else None
+        return err
 
     def _ticks_to_rad_scalar(self, p: float) -> np.float64:
-        err = self._error_scalar(p)
-        if err is not None:
-            p = p - err
-        return np.float64(self.sign * (p - self.zero_ticks) * self.rad_per_tick)
+        return np.float64(self.sign * (p - self._error_scalar(p) - self.zero_ticks) * self.rad_per_tick)
 
     def rad_to_ticks(self, angle_rad):
         """Inverse of :meth:`ticks_to_rad`, rounded to whole ticks (what a servo accepts)."""
@@ -211,10 +206,10 @@ class GimbalModel:
         ω (2, 3) and points q (2, 3), pan first, the tilt axis carried by the pan rotation (the
         product of exponentials' space Jacobian: a point turns by ω × (p - q) per radian about
         each axis)."""
-        c1, s1, c2, s2 = math.cos(pan_rad), math.sin(pan_rad), math.cos(tilt_rad), math.sin(tilt_rad)
+        trig = _trig_outer(pan_rad, tilt_rad)
         _, Cw, B = self._basis()
-        T = (np.array([1.0, c2, s2, c1, c1 * c2, c1 * s2, s1, s1 * c2, s1 * s2]) @ Cw).reshape(4, 4)
-        om_q = (np.array([1.0, c1, s1]) @ B).reshape(2, 2, 3)
+        T = (trig @ Cw).reshape(4, 4)
+        om_q = (trig[_PAN_TERMS] @ B).reshape(2, 2, 3)
         return T, om_q[0], om_q[1]
 
     def _basis(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -281,6 +276,9 @@ def _revolute_terms(omega: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.nd
     Ec[:3, :3], Ec[:3, 3] = -K2, K2 @ q
     Es[:3, :3], Es[:3, 3] = K, -K @ q
     return E0, Ec, Es
+
+
+_PAN_TERMS = [0, 3, 6]  # (1, c1, s1) in :func:`_trig_outer`
 
 
 def _trig_outer(pan_rad: float, tilt_rad: float) -> np.ndarray:

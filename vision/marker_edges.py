@@ -22,6 +22,7 @@ _EDGE_T = np.linspace(0.15, 0.85, _EDGE_SAMPLES)
 _PLATEAU_T = np.linspace(0.15, 0.85, 8)
 _EDGE_OFF = np.linspace(-1.0, 1.0, _EDGE_STEPS)[None, :]
 _NEXT = [1, 2, 3, 0]  # the next corner of each corner
+_NORMAL_SIGN = np.array([1.0, -1.0])  # (d_y, -d_x) = d[::-1] * this: a side's normal
 
 
 def _weighted_lines(P: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -67,9 +68,6 @@ def _sides(quads: np.ndarray, cells: int):
     # outward normals (d_y, -d_x) for clockwise corners (y down), times the orientation's sign
     n = d[..., ::-1] * (np.where(area < 0, -1.0, 1.0)[:, None, None] * _NORMAL_SIGN)
     return side, d, n, side.sum(1) / 4 / cells  # .mean(1): the same division, less dispatch
-
-
-_NORMAL_SIGN = np.array([1.0, -1.0])
 
 
 def _profiles(img, quads, side, d, n, t, off):
@@ -119,10 +117,8 @@ def _plateau_slope(img: np.ndarray, quads: np.ndarray, cells: int) -> np.ndarray
     prof, _ = _profiles(img, quads, side, d, n, _PLATEAU_T, off)
     step = np.maximum(prof[:, -q:].sum(1) / q - prof[:, :q].sum(1) / q, 1.0)  # the means
     tail = np.maximum(np.abs(prof[:, -1] - prof[:, -q]), np.abs(prof[:, q - 1] - prof[:, 0])) / step
-    # np.median per row (finite values; its NaN handling and partition dispatch cost more here)
-    srt = np.sort(tail.reshape(len(quads), -1), axis=1)
-    k = srt.shape[1]
-    return srt[:, k // 2] if k % 2 else (srt[:, k // 2 - 1] + srt[:, k // 2]) / 2
+    tail = tail.reshape(len(quads), -1)
+    return _row_median(tail, np.ones(tail.shape, bool))[:, 0]  # np.median per row, cheaper here
 
 
 def _edge_corners(img: np.ndarray, quads: np.ndarray, cells: int, level: float = 0.5,
