@@ -540,9 +540,11 @@ class Tracker:
         t7 = self.clock()
         self.latency.add_many(lat)
         self.latency.add("publish", ms(t6, t7))
+        # the rate in capture time, as a recording's analysis computes it (publish instants add
+        # the first and last frames' latency, the first one's warm-up included)
         if self._first_result_ns is None:
-            self._first_result_ns = t7
-        self._last_result_ns = t7
+            self._first_result_ns = result.t_ns
+        self._last_result_ns = result.t_ns
 
     # ------------------------------------------------------------------ statistics
     def stats(self) -> TrackerStats:
