@@ -99,6 +99,8 @@ MODELS: dict[str, dict[str, object]] = {
     "motion_compensation": {"measure.motion_compensation": False},
     # the per-frame refinement of the four axis angles from the board in both views
     "angle_refine": {"measure.refine_angles": False},
+    # the refinement's fit of both gear flanks near a preloaded tilt's balance angle
+    "two_flank": {"measure.balance_band_rad": 0.0},
 }
 
 

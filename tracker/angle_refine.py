@@ -231,17 +231,18 @@ def balance_flank_alternative(gimbal, tilt_rad: float, band_rad: float,
     +-5 deg), and the gear sits on either flank, one backlash apart: the play model's choice
     (:meth:`tracker.play.PlayModel.output_rad`: the home flank unless gravity's torque has the
     other sign) or the other one. Needs the axis's backlash in the rig file."""
-    from tracker.play import gravity_torque_sign
+    from tracker.play import gravity_torque_coefficients, gravity_torque_sign
 
     t = gimbal.tilt
     if not getattr(t, "gravity_flank", 0) or t.backlash_rad <= 0 or band_rad <= 0:
         return None
-    if gravity_torque_sign(gimbal, tilt_rad - band_rad, up_world) == gravity_torque_sign(gimbal, tilt_rad + band_rad, up_world):
+    ab = gravity_torque_coefficients(gimbal, up_world)
+    if gravity_torque_sign(gimbal, tilt_rad - band_rad, up_world, ab) == gravity_torque_sign(gimbal, tilt_rad + band_rad, up_world, ab):
         return None
-    home = gravity_torque_sign(gimbal, 0.0, up_world)
+    home = gravity_torque_sign(gimbal, 0.0, up_world, ab)
     jump = t.sign * t.gravity_flank * t.backlash_rad
     # the play model chose the home flank (the encoder angle) where gravity's sign is home's
-    return tilt_rad + jump if gravity_torque_sign(gimbal, tilt_rad, up_world) in (0, home) else tilt_rad - jump
+    return tilt_rad + jump if gravity_torque_sign(gimbal, tilt_rad, up_world, ab) in (0, home) else tilt_rad - jump
 
 
 def refine_measurement(pair_markers: dict, angles_rad: dict, cameras: dict, gimbals: dict, board,

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import math
 from dataclasses import dataclass, field
 
 from vision.errors import InputError
@@ -185,9 +186,10 @@ class MeasureConfig:
     refine_angles: bool = True
     #: near a preloaded tilt's gravity balance angle (within this) the refinement fits both gear
     #: flanks and keeps the better (:func:`tracker.angle_refine.balance_flank_alternative`; needs
-    #: the tilt's backlash in the rig file). 0 (off) by default: at booms 106.9-121.2 deg (5 deg)
-    #: it lowered the tip RMS but not flatness or parallelism (experiments/README.md)
-    balance_band_rad: float = 0.0
+    #: the tilt's backlash in the rig file; 0: off). 5 deg: the crane's 16 booms with the shipped
+    #: calibration lose 0.7-1.0 mm of tip RMS at 96.7-116.2 deg and meet the radius target at all
+    #: of them (experiments/README.md, "two-flank fit")
+    balance_band_rad: float = math.radians(5.0)
 
 
 @dataclass

@@ -14,6 +14,8 @@ encoder angle is the output angle and the play operator is not replayed on it.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -87,17 +89,26 @@ def run_flank_setting_moves(bus, rig, servo_ids, timebase, *, direction: int = 1
     return {i: goals[i] - int(present[i]) for i in goals}
 
 
-def gravity_torque_sign(model, tilt_rad: float, up_world: np.ndarray) -> int:
-    """Sign of gravity's torque about ``model``'s tilt axis at ``tilt_rad`` (pan at home; the pan
-    axis is near vertical, so the pan angle hardly changes it), the camera centre as the centre of
-    mass: the flank a preloaded tilt rests on flips where it changes (the balance angle, e.g. a
-    camera tilted up past the vertical through its axis)."""
-    from vision.gimbal import rotation_about
-
+def gravity_torque_coefficients(model, up_world: np.ndarray) -> tuple[float, float]:
+    """(A, B) with gravity's torque about ``model``'s tilt axis at tilt angle th proportional to
+    ``A cos th + B sin th`` (pan at home; the pan axis is near vertical, so the pan angle hardly
+    changes it), the camera centre as the centre of mass. Rodrigues' formula turns the lever
+    ``c0`` into ``c0 cos th + (w x c0) sin th + w (w . c0)(1 - cos th)``, whose last term has no
+    torque about ``w``: two numbers per gimbal, so the sign costs no matrix per encoder reading."""
     t = model.tilt
+    w = np.asarray(t.omega, float) / np.linalg.norm(t.omega)
     g_base = -(model.T_world_gimbal[:3, :3].T @ np.asarray(up_world, float))
-    c = rotation_about(t.omega, float(tilt_rad)) @ (model.M_gimbal_cam[:3, 3] - t.q_m)
-    return int(np.sign(float(t.omega @ np.cross(c, g_base))))
+    c0 = model.M_gimbal_cam[:3, 3] - t.q_m
+    return float(w @ np.cross(c0, g_base)), float(w @ np.cross(np.cross(w, c0), g_base))
+
+
+def gravity_torque_sign(model, tilt_rad: float, up_world: np.ndarray, coefficients: tuple[float, float] | None = None) -> int:
+    """Sign of gravity's torque about ``model``'s tilt axis at ``tilt_rad``
+    (:func:`gravity_torque_coefficients`, or their precomputed ``coefficients``): the flank a
+    preloaded tilt rests on flips where it changes (the balance angle, e.g. a camera tilted up
+    past the vertical through its axis)."""
+    a, b = coefficients if coefficients is not None else gravity_torque_coefficients(model, up_world)
+    return int(np.sign(a * math.cos(tilt_rad) + b * math.sin(tilt_rad)))
 
 
 class PlayModel:
@@ -134,9 +145,10 @@ class PlayModel:
             for g in rig.gimbals.values():
                 t = g.tilt
                 if getattr(t, "gravity_flank", 0) and t.backlash_rad > 0 and config.backlash_rad is None:
-                    home = gravity_torque_sign(g, 0.0, up)
+                    ab = gravity_torque_coefficients(g, up)
+                    home = gravity_torque_sign(g, 0.0, up, ab)
                     if home:
-                        self._preload[t.servo_id] = (g, up, home, t.sign * t.gravity_flank * t.backlash_rad)
+                        self._preload[t.servo_id] = (g, up, ab, home, t.sign * t.gravity_flank * t.backlash_rad)
 
     def unknown_flanks(self) -> list[int]:
         """Servo ids of the free axes with backlash whose start flank is unknown (no reading yet)."""
@@ -164,8 +176,8 @@ class PlayModel:
         out = self._out.get(servo_id)
         pre = self._preload.get(servo_id)
         if pre is not None:
-            g, up, home, jump = pre
-            out = theta_rad if gravity_torque_sign(g, theta_rad, up) in (0, home) else theta_rad + jump
+            g, up, ab, home, jump = pre
+            out = theta_rad if gravity_torque_sign(g, theta_rad, up, ab) in (0, home) else theta_rad + jump
         elif half <= 0:
             out = theta_rad
         elif out is None:

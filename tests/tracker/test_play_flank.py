@@ -56,3 +56,30 @@ def test_preloaded_axis_keeps_its_flank():
         offsets.append(out - ticks * rpt)
         assert pm.output_rad(2, tilt.ticks_to_rad(ticks)) == tilt.ticks_to_rad(ticks)
     assert np.ptp(offsets) < 1e-12  # constant: the calibrated zero holds it
+
+
+def test_gravity_torque_sign_from_two_coefficients_matches_the_rotated_lever():
+    """The closed form (A cos th + B sin th) against gravity's torque on the lever turned by the
+    full rotation about a skewed tilt axis, on a tilted base: the same sign everywhere."""
+    from tracker.play import gravity_torque_coefficients, gravity_torque_sign
+    from vision.gimbal import rotation_about
+    from vision.transforms import exp_so3, make_T
+
+    rng = np.random.default_rng(5)
+    pan = AxisModel(1, [0.001, -0.002, 1.0], [0.003, 0, 0], 0.0, 1, 3.0)
+    tilt = AxisModel(2, [1.0, 0.004, 0.005], [0.0, 0.016, 0.135], 0.0, 1, 3.0, backlash_rad=B, gravity_flank=1)
+    m = GimbalModel("cam0", pan, tilt, M_gimbal_cam=make_T(np.eye(3), [0.006, 0.056, 0.178]),
+                    T_world_gimbal=make_T(exp_so3(np.radians([0.4, -0.3, -6.0])), np.zeros(3)))
+    up = np.array([0.004, -0.003, 1.0])
+    g_base = -(m.T_world_gimbal[:3, :3].T @ up)
+    ab = gravity_torque_coefficients(m, up)
+    w = np.asarray(tilt.omega) / np.linalg.norm(tilt.omega)
+    changes = 0
+    prev = None
+    for th in np.sort(rng.uniform(-1.2, 1.4, 2000)):
+        c = rotation_about(w, th) @ (m.M_gimbal_cam[:3, 3] - tilt.q_m)
+        ref = int(np.sign(w @ np.cross(c, g_base)))
+        assert gravity_torque_sign(m, th, up, ab) == gravity_torque_sign(m, th, up) == ref
+        changes += prev is not None and ref != prev
+        prev = ref
+    assert changes == 1  # one balance angle in the travel
