@@ -329,14 +329,33 @@ def choose_free_axes(camera: CameraModel, views: list[PatternView], patterns: li
     return (free[0], free[1]), info
 
 
+def drop_reversed(views: list[PatternView], free: tuple[bool, bool], stamp_offset_ns: int = 0,
+                  max_reversal_ticks: float = 2.0) -> list[PatternView]:
+    """The views without those whose free axis went back by more than ``max_reversal_ticks``
+    against its approach after reaching its extreme (:meth:`TickHistory.reversal`): the extreme
+    reading then no longer gives its angle, and which flank it rests on depends on the dead band
+    still to be estimated. On the virtual rig 2 of gimbal0's 163 step-2 views (0.017 deg each,
+    a 5-tick reversal against a 4.4-tick dead band); kept, they shift its axis points."""
+    out = []
+    for v in views:
+        h = v.history
+        if h is not None and len(h.t_ns):
+            r = h.reversal(int(v.t_ns) - int(stamp_offset_ns), tuple(v.approach))
+            if any(f and r[a] > max_reversal_ticks for a, f in enumerate(free)):
+                continue
+        out.append(v)
+    return out
+
+
 def estimate_axes(camera: CameraModel, views: list[PatternView], patterns: list[PatternGeometry], *,
-                  stamp_offset_ns: int = 0, **kw) -> AxesResult:
+                  stamp_offset_ns: int = 0, max_reversal_ticks: float = 2.0, **kw) -> AxesResult:
     """Calibrate the pan and tilt axes of one gimbal (step 2); see :func:`estimate_axes_once`.
 
     Views with an encoder history (:class:`calibration.tick_history.TickHistory`) are first
     sorted into free and preloaded axes (:func:`choose_free_axes`); each axis's angles then come
     from the readings that hold for it (the stamp minus ``stamp_offset_ns`` is the exposure),
-    and a preloaded axis has no play at rest. A preloaded tilt whose sweep crosses its balance
+    and a preloaded axis has no play at rest; a view whose free axis reversed after its approach
+    is left out (:func:`drop_reversed`). A preloaded tilt whose sweep crosses its balance
     angle gets its dead band from the flank change (:mod:`calibration.balance`; ``flank_change``,
     ``approach_offset_rad[1]``).
     """
@@ -345,6 +364,7 @@ def estimate_axes(camera: CameraModel, views: list[PatternView], patterns: list[
         res.views = list(views)
         return res
     free, info = choose_free_axes(camera, views, patterns, stamp_offset_ns=stamp_offset_ns)
+    views = drop_reversed(views, free, stamp_offset_ns, max_reversal_ticks)
     eff = [with_effective_ticks(v, free, stamp_offset_ns) for v in views]
     res = estimate_axes_once(camera, eff, patterns, force_preloaded=(not free[0], not free[1]), **kw)
     fc = None

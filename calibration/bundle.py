@@ -273,6 +273,10 @@ class Bundle:
         self.f_base = flags(refine_base, ng)
         self.n_enc = [int(v) for v in (refine_encoder if isinstance(refine_encoder, list | tuple) else [refine_encoder] * ng)]
         self.encoder_prior_ticks = float(encoder_prior_ticks)
+        #: the image noise [px, per coordinate] the prior residuals are scaled by, so that a prior's
+        #: weight against the corners is that of a sigma-normalised (Bayesian) problem; set by
+        #: :meth:`solve` from its own residuals
+        self.prior_sigma_px = 1.0
         # the gimbal gear's eccentricity (once per output turn; ISO 1328 runout: 0.01-0.04 deg,
         # ~1.4 ticks at most at 3:1): [c, s] per axis, with its own prior
         self.f_gear = flags(refine_gear, ng)
@@ -448,18 +452,22 @@ class Bundle:
         return np.concatenate([r, prior]) if len(prior) else r
 
     def _encoder_prior(self, x: np.ndarray) -> np.ndarray:
-        """Prior residuals of the periodic-error coefficients (value / encoder_prior_ticks, in
-        pixel-equivalent units): the data sheet bounds the error (AS5045 INL: a few tenths of a
+        """Prior residuals of the periodic-error coefficients (value / prior sigma, times the image
+        noise ``prior_sigma_px``): the data sheet bounds the error (AS5045 INL: a few tenths of a
         degree at the horn) and a sweep over part of a horn turn leaves large opposite terms
-        nearly unseen; without a prior they trade against the axis geometry."""
+        nearly unseen; without a prior they trade against the axis geometry. Scaled by the image
+        noise, not by 1 px: the corners' residuals are ~0.06 px, so an unscaled prior weighs ~300x
+        too much and, along a weakly seen direction (a tilt's angle scale, i.e. the linear part of
+        its gear's eccentricity over a partial turn, against the axis's distance from the camera
+        times the boards' distance), pulls the terms to zero and the axis point by ~0.4 mm."""
         out = []
         for gi, ne in enumerate(self.n_enc):
             if ne:
                 c = np.concatenate([e.ravel() for e in self._enc0[gi]]) + x[self.blocks[("enc", gi)]]
-                out.append(c / self.encoder_prior_ticks)
+                out.append(c * (self.prior_sigma_px / self.encoder_prior_ticks))
         for gi, f in enumerate(self.f_gear):
             if f:
-                out.append((self._gear0[gi].ravel() + x[self.blocks[("gear", gi)]]) / self.gear_prior_ticks)
+                out.append((self._gear0[gi].ravel() + x[self.blocks[("gear", gi)]]) * (self.prior_sigma_px / self.gear_prior_ticks))
         return np.concatenate(out) if out else np.zeros(0)
 
     def jacobian(self, x: np.ndarray) -> sp.csr_matrix:
@@ -591,14 +599,14 @@ class Bundle:
                 k = blk.stop - blk.start
                 rows_all.append(2 * N + n_prior + np.arange(k))
                 cols_all.append(np.arange(blk.start, blk.stop))
-                vals_all.append(np.full(k, 1.0 / self.encoder_prior_ticks))
+                vals_all.append(np.full(k, self.prior_sigma_px / self.encoder_prior_ticks))
                 n_prior += k
         for gi, f in enumerate(self.f_gear):
             if f:
                 blk = self.blocks[("gear", gi)]
                 rows_all.append(2 * N + n_prior + np.arange(4))
                 cols_all.append(np.arange(blk.start, blk.stop))
-                vals_all.append(np.full(4, 1.0 / self.gear_prior_ticks))
+                vals_all.append(np.full(4, self.prior_sigma_px / self.gear_prior_ticks))
                 n_prior += 4
         rows = np.concatenate(rows_all) if rows_all else np.zeros(0, int)
         cols = np.concatenate(cols_all) if cols_all else np.zeros(0, int)
@@ -652,15 +660,22 @@ class Bundle:
         m = 2 * len(self.obs.frame)
         if m <= self.n:
             raise EstimationError(f"bundle adjustment: {m} residuals cannot determine {self.n} parameters")
-        x0 = np.zeros(self.n)
-        if analytic:
-            res = levenberg_marquardt(self.residuals, self.jacobian, x0, f_scale=f_scale_px, robust=loss != "linear",
-                                      max_iter=max_nfev)
-        else:
-            res = least_squares(self.residuals, x0, jac_sparsity=self.sparsity(), method="trf",
-                                loss=loss, f_scale=f_scale_px, x_scale="jac", tr_solver="lsmr",
-                                max_nfev=max_nfev, verbose=verbose)
         N2 = 2 * len(self.obs.frame)
+
+        def minimize(x0):
+            if analytic:
+                return levenberg_marquardt(self.residuals, self.jacobian, x0, f_scale=f_scale_px,
+                                           robust=loss != "linear", max_iter=max_nfev)
+            return least_squares(self.residuals, x0, jac_sparsity=self.sparsity(), method="trf",
+                                 loss=loss, f_scale=f_scale_px, x_scale="jac", tr_solver="lsmr",
+                                 max_nfev=max_nfev, verbose=verbose)
+
+        self.prior_sigma_px = 1.0
+        res = minimize(np.zeros(self.n))
+        if len(res.fun) > N2:  # priors: weigh them against the image noise the data show, then solve again
+            rn0 = np.linalg.norm(res.fun[:N2].reshape(-1, 2), axis=1)
+            self.prior_sigma_px = float(np.median(rn0) / np.sqrt(2 * np.log(2))) or 1.0  # Rayleigh median
+            res = minimize(res.x)
         r = res.fun[:N2].reshape(-1, 2)
         rn = np.linalg.norm(r, axis=1)
         # robust scale from the median absolute residual; inliers within 5 sigma

@@ -66,6 +66,22 @@ class TickHistory:
             out[a] = max(cand) if approach[a] > 0 else min(cand)
         return out
 
+    def reversal(self, t_ns: int, approach: tuple[int, int]) -> np.ndarray:
+        """(pan, tilt): per axis how far [ticks] the reading went back against ``approach`` after its
+        extreme in that direction, up to ``t_ns`` (0 where the approach is unknown).
+
+        Hunting at rest backs off a tick or two; a larger reversal (the move re-sent a goal the
+        servo had overshot, and its new static error lies on the other side) may have carried a
+        free axis's output back across its dead band, and then neither flank is known."""
+        k = self._upto(t_ns)
+        out = np.zeros(2)
+        for a in range(2):
+            if approach[a] == 0:
+                continue
+            col = self.ticks[:k, a] * approach[a]  # the approach direction as +
+            out[a] = float(np.max(np.maximum.accumulate(col) - col))
+        return out
+
     def effective(self, t_ns: int, approach: tuple[int, int], free: tuple[bool, bool], goal=None) -> np.ndarray:
         """The readings that give each axis's angle at ``t_ns``: the extreme on a free axis, the
         present reading on a preloaded one."""

@@ -74,3 +74,22 @@ def test_goal_counts_once_the_reading_came_within_a_tick_of_it():
     assert back.extreme(t[-1], (-1, 0), back.goal)[0] == 1000
     v = PatternView(0.0, 0.0, np.zeros(0), np.zeros((0, 4, 2)), approach=(-1, 1), t_ns=int(t[-1]), history=back)
     assert with_effective_ticks(v, (True, False)).pan_ticks == 1000.0
+
+
+def test_reversal_after_the_extreme_and_the_views_it_leaves_out():
+    import dataclasses
+
+    from calibration.axes import PatternView, drop_reversed
+
+    t = np.arange(6, dtype=np.int64) * 5_000_000
+    # pan arrived from above (approach -1) and rests at -4343, the re-sent goal -4340 carries it
+    # back up by 5 ticks; the tilt hunts by one tick
+    h = TickHistory(t, [[-4343, 1190], [-4343, 1210], [-4341, 1224], [-4338, 1225], [-4338, 1224], [-4339, 1225]])
+    r = h.reversal(int(t[-1]), (-1, 1))
+    assert r.tolist() == [5.0, 1.0]
+    assert h.reversal(int(t[2]), (-1, 1)).tolist() == [2.0, 0.0]  # only the reads up to then
+    assert h.reversal(int(t[-1]), (0, 1)).tolist() == [0.0, 1.0]
+    v = PatternView(-4338.0, 1225.0, np.zeros(0, int), np.zeros((0, 4, 2)), "pan", "p", (-1, 1), int(t[-1]), h)
+    ok = dataclasses.replace(v, approach=(1, 1))  # the same readings approached from below: no reversal
+    assert drop_reversed([v, ok], (True, False)) == [ok]
+    assert drop_reversed([v, ok], (False, False)) == [v, ok]  # a preloaded axis's output follows the horn
