@@ -9,6 +9,11 @@ eccentricity. Truth is read here only (an experiment), never in calibration/.
     python -m experiments.step2_diagnosis [--gimbal gimbal0] [--full] [--out F.json]
     python -m experiments.step2_diagnosis --estimate [--gimbal gimbal0] [--single-board]
     python -m experiments.step2_diagnosis --score-rig calibration/virtual_rig_calibrated.yaml
+    python -m experiments.step2_diagnosis --estimate --gimbal gimbal0 --pickle /tmp/g0.pkl
+    python -m experiments.step2_diagnosis --isolate /tmp/g0.pkl
+
+``--isolate F.pkl``: step 2 of a ``--estimate --pickle`` file again, with its readings as
+captured, as exact readings of the true model, and as the true angles (:func:`isolate`).
 
 ``--score-rig F.yaml``: score a calibrated rig file against the simulator's truth as ``calibrate
 all --sim`` does today (e.g. an older shipped file, after the scoring changed).
@@ -151,6 +156,76 @@ def score_rig_file(path) -> dict:
     return {**score_against_truth(rig, truth), **error_model_errors(rig, truth, imperf)}
 
 
+def isolate(pickle_path: str) -> dict:
+    """Step 2 re-estimated from a ``--estimate --pickle`` file with its readings (a) as captured,
+    (b) replaced by exact readings of the true model (each view's true angles through the true
+    periodic error and dead band: what the error models can represent exactly, no hunting, no
+    play misses), (c) the true angles themselves with no error model. (b) against (c) is the
+    estimator's own bias with the error models on; (a) against (b) that of the readings. Also
+    the views whose reading, through the true model, misses the true angle by > 0.005 deg."""
+    import dataclasses
+    import pickle
+
+    from calibration.axes import estimate_axes
+    from calibration.scoring import axis_errors
+
+    with open(pickle_path, "rb") as fh:
+        d = pickle.load(fh)
+    gimbal = next(n for n, m in d["truth"].gimbals.items() if m.pan.servo_id == d["ids"][0])
+    tm = d["truth"].gimbals[gimbal]
+    imp = {int(k): v for k, v in d["imperfections"]["servos"].items()}
+    back = [float(imp[i]["backlash_rad"]) for i in d["ids"]]
+    frames = d["frames"]
+
+    def exact(ax, th):  # the (non-integer) reading whose model angle is th
+        h = ax.sign * th / ax.rad_per_tick + ax.zero_ticks
+        p = h
+        for _ in range(8):
+            p = h + ax.encoder_error_ticks(p)
+        return float(p)
+
+    misses, vb, vc = [], [], []
+    for v in d["views"]:
+        f = frames[v.t_ns]
+        play = np.asarray(f.play_rad)
+        # the truth's reading model: the free pan on its approach's flank; the loaded tilt on
+        # gravity's, past its balance angle (play > 0) one dead band above the reading's angle
+        side = np.sign(play[1]) if abs(play[1]) > 0.25 * back[1] else 0.0
+        th_read = (f.pan_rad + v.approach[0] * back[0] / 2, f.tilt_rad - (back[1] if side > 0 else 0.0))
+        vb.append(dataclasses.replace(v, pan_ticks=exact(tm.pan, th_read[0]), tilt_ticks=exact(tm.tilt, th_read[1]),
+                                      history=None, approach=(v.approach[0], 2 if side > 0 else 0)))
+        vc.append(dataclasses.replace(v, pan_ticks=tm.pan.zero_ticks + tm.pan.sign * f.pan_rad / tm.pan.rad_per_tick,
+                                      tilt_ticks=tm.tilt.zero_ticks + tm.tilt.sign * f.tilt_rad / tm.tilt.rad_per_tick,
+                                      history=None, approach=(0, 0)))
+    kp, kt = (1.0 / np.degrees(ax.rad_per_tick) for ax in (tm.pan, tm.tilt))
+    ticks = np.array([[tm.pan.zero_ticks + x * kp, tm.tilt.zero_ticks + y * kt]
+                      for x in np.linspace(-25, 25, 5) for y in np.linspace(-20, 20, 5)])
+    kw = dict(gimbal=gimbal, servo_ids=d["ids"], gear_ratio=(tm.pan.gear_ratio, tm.tilt.gear_ratio),
+              zero_ticks=d["zero"])
+    out = {"gimbal": gimbal}
+    for key, vs, extra in (("captured", d["views"], {}), ("exact_true_model", vb, {"force_preloaded": (False, True)}),
+                           ("true_angles_no_error_model", vc, {"encoder_harmonics": 0, "gear_min_span_deg": np.inf})):
+        if key == "exact_true_model":
+            from calibration.axes import estimate_axes_once
+
+            a = estimate_axes_once(d["camera"], vs, d["geos"], flank_step=(False, True), **extra, **kw)
+        else:
+            a = estimate_axes(d["camera"], vs, d["geos"], **extra, **kw)
+        e = axis_errors(a.model, tm, ticks)
+        out[key] = {"tilt_point_mm": e["tilt_point_mm"], "pan_point_mm": e["pan_point_mm"],
+                    "tilt_direction_deg": e["tilt_direction_deg"], "n_views": a.n_views,
+                    "tilt_gear_ticks": np.round(a.model.tilt.gear_fourier_ticks, 3).tolist()}
+        if key == "captured":
+            for v in a.views:
+                f = frames[v.t_ns]
+                ep = f.pan_rad - (float(tm.pan.ticks_to_rad(v.pan_ticks)) - v.approach[0] * back[0] / 2)
+                if abs(np.degrees(ep)) > 0.005:
+                    misses.append({"sweep": v.sweep, "pan_deg": float(np.degrees(f.pan_rad)), "pan_error_deg": float(np.degrees(ep))})
+    out["tilt_gear_true_ticks"] = np.round(tm.tilt.gear_fourier_ticks, 3).tolist()
+    out["captured_pan_reading_misses"] = misses
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--gimbal", default="gimbal0")
@@ -161,7 +236,11 @@ def main() -> None:
     ap.add_argument("--single-board", action="store_true", help="with --estimate: the one board straight ahead")
     ap.add_argument("--rig-yaml", help="with --estimate: another virtual rig (e.g. one imperfection switched off)")
     ap.add_argument("--score-rig", metavar="F.yaml", help="score this rig file against the truth and stop")
+    ap.add_argument("--isolate", metavar="F.pkl", help="re-estimate a --estimate --pickle file's step 2 with exact readings too")
     a = ap.parse_args()
+    if a.isolate:
+        print(json.dumps(isolate(a.isolate), indent=1, default=float))
+        return
     if a.score_rig:
         print(json.dumps(score_rig_file(a.score_rig), indent=1, default=float))
         return

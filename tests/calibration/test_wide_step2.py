@@ -41,7 +41,11 @@ def fitted():  # ~1 min on a quiet machine (the flank change's candidates each s
         t0, pan=dataclasses.replace(t0.pan, encoder_fourier_ticks=ENC["pan"], gear_fourier_ticks=GEAR["pan"]),
         tilt=dataclasses.replace(t0.tilt, encoder_fourier_ticks=ENC["tilt"], gear_fourier_ticks=GEAR["tilt"]))
     boards = {"pan": [(az, 0.0) for az in (-70, -40, 0, 40, 70)], "tilt": [(0.0, el) for el in (-44, -26, 0, 26, 40, 54, 68)]}
-    centre = (_board(200, "ahead"), _placed(truth, 0.0, 0.0))
+    # the procedure's large board straight ahead (12 x 8 markers, seen in both sweeps): with a small
+    # board there the tilt's gear sine term (its angle scale over -44..+70 deg, which trades against
+    # the axis's distance from the camera times the boards') is determined only to +-1.2 ticks
+    # (+-1 mm of axis point); a prior weighed as if the corners were 1 px noisy used to hide that
+    centre = (dataclasses.replace(cs.big_pattern(first_id=300), name="ahead"), cs.pattern_in_front(truth))
     geos = {}
     for sweep, places in boards.items():  # each sweep's boards (the one ahead shared), ids reused
         geos[sweep] = [centre if (az, el) == (0.0, 0.0) else (_board(100 + 12 * k, f"{sweep}{k}"), _placed(truth, az, el))
