@@ -456,8 +456,8 @@ class Bundle:
         noise ``prior_sigma_px``): the data sheet bounds the error (AS5045 INL: a few tenths of a
         degree at the horn) and a sweep over part of a horn turn leaves large opposite terms
         nearly unseen; without a prior they trade against the axis geometry. Scaled by the image
-        noise, not by 1 px: the corners' residuals are ~0.06 px, so an unscaled prior weighs ~300x
-        too much and, along a weakly seen direction (a tilt's angle scale, i.e. the linear part of
+        noise, not by 1 px: the rendered views' corners are ~0.045 px noisy per coordinate, so an
+        unscaled prior weighs ~500x too much and, along a weakly seen direction (a tilt's angle scale, i.e. the linear part of
         its gear's eccentricity over a partial turn, against the axis's distance from the camera
         times the boards' distance), pulls the terms to zero and the axis point by ~0.4 mm."""
         out = []
