@@ -72,7 +72,9 @@ class Capturer:
         self.free: dict[int, bool] = {}
         #: camera name -> its stamp's delay on the true mid-exposure [ns] (the time-offset step's)
         self.stamp_offset_ns: dict[str, int] = {}
-        self._hist: tuple[list, list, list] = ([], [], [])  # read times, ids, positions since the last move
+        self._hist: tuple[list, list, list] = ([], [], [])  # read times, ids, positions (see move)
+        #: servo id -> time the move that set its present goal began (where its extreme counts from)
+        self._since: dict[int, int] = {}
 
     def _poll(self, ids):
         """One sync read, kept in the history of the current move (time = middle of the read);
@@ -101,7 +103,8 @@ class Capturer:
         return s
 
     def history(self, pan_id: int, tilt_id: int) -> TickHistory:
-        """The (pan, tilt) reads since the last move began (reads that had both servos)."""
+        """The (pan, tilt) reads (those that had both servos) since the move that set the older of
+        the two present goals began, with where each axis's own goal took over (``since_ns``)."""
         t, tk = [], []
         for ti, pos in zip(self._hist[0], self._hist[2], strict=True):
             if pan_id in pos and tilt_id in pos:
@@ -109,11 +112,12 @@ class Capturer:
                 tk.append((pos[pan_id], pos[tilt_id]))
         g = self._last_goal
         goal = (g[pan_id], g[tilt_id]) if pan_id in g and tilt_id in g else None
-        return TickHistory(np.array(t, np.int64), np.array(tk, float).reshape(-1, 2), goal)
+        since = (self._since.get(pan_id, 0), self._since.get(tilt_id, 0))
+        return TickHistory(np.array(t, np.int64), np.array(tk, float).reshape(-1, 2), goal, since)
 
     def effective_ticks(self, g: GimbalIO, frame, approach=(0, 0)) -> dict[int, float]:
         """The readings that give the gimbal's angles at ``frame``'s exposure (see
-        :mod:`calibration.tick_history`), from the reads since the last move."""
+        :mod:`calibration.tick_history`), from the reads of the moves that set the present goals."""
         h = self.history(g.pan_id, g.tilt_id)
         t = int(frame.t_exposure_ns) - int(self.stamp_offset_ns.get(getattr(g.source, "name", ""), 0))
         free = (self.free.get(g.pan_id, False), self.free.get(g.tilt_id, False))
@@ -139,7 +143,16 @@ class Capturer:
     def move(self, goals: dict[int, int]) -> tuple[dict[int, int], int]:
         """Write goals, wait until every servo is within tolerance and still; (ticks, t_still_ns)."""
         goals = {int(k): int(v) for k, v in goals.items()}
-        self._hist = ([], [], [])
+        # a servo handed the goal it already holds does not move again: its reads since the move
+        # that set that goal stay (they hold its approach); the others start afresh here
+        t_start = self.now_ns()
+        kept = [self._since[i] for i, g in goals.items() if self._last_goal.get(i) == g and i in self._since]
+        t_keep = min(kept, default=t_start)
+        k = int(np.searchsorted(np.asarray(self._hist[0], np.int64), t_keep, side="left"))
+        self._hist = tuple(col[k:] for col in self._hist)
+        for i, g in goals.items():
+            if self._last_goal.get(i) != g or i not in self._since:
+                self._since[i] = t_start
         self._poll(list(goals))  # where the move starts from
         self.bus.sync_write_goal_positions(goals)
         self._last_goal.update(goals)

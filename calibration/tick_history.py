@@ -14,6 +14,12 @@ and hunts +-1 tick around that. Behind an external gear with play this matters t
 
 Neither can be seen from one reading; both follow from the readings polled over the move and
 the rest before the exposure. Which axes are free is step 2's finding (``AxesResult.preloaded``).
+
+An axis's extreme counts from the move that gave it its present goal (``since_ns``), not from
+the view's last move: approached from one side, the axis whose stop needs no detour gets the
+same goal again in the second move while the other axis comes back from its detour. A real
+servo handed the same goal keeps holding, so its approach, the few ms on the goal and the rest
+since then are all in the first move's reads.
 """
 
 from __future__ import annotations
@@ -31,6 +37,9 @@ class TickHistory:
     t_ns: np.ndarray
     ticks: np.ndarray
     goal: tuple | None = None  # (pan, tilt) Goal Position of the move
+    #: (pan, tilt) read time from which each axis's extreme counts: the start of the move that set
+    #: its present goal (None: the first read, i.e. both goals set by the view's last move)
+    since_ns: tuple | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "t_ns", np.asarray(self.t_ns, np.int64).reshape(-1))
@@ -47,8 +56,8 @@ class TickHistory:
         return self.ticks[self._upto(t_ns) - 1].copy()
 
     def extreme(self, t_ns: int, approach: tuple[int, int], goal=None) -> np.ndarray:
-        """(pan, tilt): per axis the largest (approach +1) or smallest (-1) reading up to
-        ``t_ns``; the reading at ``t_ns`` where the approach is unknown (0).
+        """(pan, tilt): per axis the largest (approach +1) or smallest (-1) reading from
+        ``since_ns`` up to ``t_ns``; the reading at ``t_ns`` where the approach is unknown (0).
 
         ``goal`` (pan, tilt): the move's Goal Position. The servo's profile ends on it and the
         static error of the controller follows, so a reading that came within a tick of the goal
@@ -59,7 +68,8 @@ class TickHistory:
         for a in range(2):
             if approach[a] == 0:
                 continue
-            col = self.ticks[:k, a]
+            i0 = 0 if self.since_ns is None else int(np.searchsorted(self.t_ns, int(self.since_ns[a]), side="left"))
+            col = self.ticks[min(i0, k - 1):k, a]
             cand = list(col)
             if goal is not None and np.min(np.abs(col - goal[a])) <= 1:
                 cand.append(float(goal[a]))
