@@ -88,3 +88,44 @@ def test_history_of_a_view_still_starts_where_every_goal_changed():
     cap.move({1: 60, 2: 20})  # both new: the older reads go
     h = cap.history(1, 2)
     assert h.ticks[0].tolist() == [100, 80] and h.since_ns[0] == h.since_ns[1] <= h.t_ns[0]
+
+
+class _Frames:
+    """A camera whose frames are exposed every 33 ms (mid-exposure stamps, no offset)."""
+
+    name = "cam"
+
+    def __init__(self, clock):
+        self.clock, self.k = clock, 0
+
+    def read(self, timeout_s=0.0):
+        t = 1.0 + 0.033 * self.k
+        if self.clock.t < t + 0.005:  # delivered 5 ms after its mid-exposure
+            self.clock.sleep(timeout_s)
+            return None
+        self.k += 1
+        return SimpleNamespace(t_exposure_ns=int(round(t * 1e9)), image=None)
+
+
+def test_a_frame_exposed_across_a_reading_change_is_not_used():
+    clk = _Clock()
+
+    class _Bus:  # still servos; the tilt hunts a tick up 1.3 ms after the 2nd frame's exposure
+        def sync_read_state(self, ids):
+            tilt = 501 if clk.t >= 1.033 + 0.0013 else 500
+            return SimpleNamespace(positions={1: 100, 2: tilt}, velocities={1: 0, 2: 0})
+
+        def sync_write_goal_positions(self, goals):
+            pass
+
+    cap = Capturer(_Bus(), timebase=clk, poll_cost_s=1e-3, exposure_margin_ms=0.0)
+    cap.free = {1: True, 2: False}
+    g = SimpleNamespace(pan_id=1, tilt_id=2, source=_Frames(clk))
+    cap.move({1: 100, 2: 500})
+    clk.t = 1.03  # the next frame (1.033 s) is exposed after the move
+    f = cap.grab(g.source, int(1.02e9), poll_ids=(1, 2))
+    assert f.t_exposure_ns == int(1.033e9) and cap.reading_changed_at(g, f)
+    f2 = cap.grab(g.source, f.t_exposure_ns, poll_ids=(1, 2))
+    assert not cap.reading_changed_at(g, f2)
+    cap.free = {1: False, 2: True}  # a free axis's hunting does not move its output
+    assert not cap.reading_changed_at(g, f)
