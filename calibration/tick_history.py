@@ -51,6 +51,12 @@ class TickHistory:
         """Number of reads at or before ``t_ns`` (at least one: the first read is the move's)."""
         return max(1, int(np.searchsorted(self.t_ns, int(t_ns), side="right")))
 
+    def _first(self, axis: int, k: int) -> int:
+        """Index of the first of the ``k`` reads that count for ``axis`` (from its ``since_ns``)."""
+        if self.since_ns is None:
+            return 0
+        return min(int(np.searchsorted(self.t_ns, int(self.since_ns[axis]), side="left")), k - 1)
+
     def at(self, t_ns: int) -> np.ndarray:
         """(pan, tilt) of the last read at or before ``t_ns``."""
         return self.ticks[self._upto(t_ns) - 1].copy()
@@ -68,8 +74,7 @@ class TickHistory:
         for a in range(2):
             if approach[a] == 0:
                 continue
-            i0 = 0 if self.since_ns is None else int(np.searchsorted(self.t_ns, int(self.since_ns[a]), side="left"))
-            col = self.ticks[min(i0, k - 1):k, a]
+            col = self.ticks[self._first(a, k):k, a]
             cand = list(col)
             if goal is not None and np.min(np.abs(col - goal[a])) <= 1:
                 cand.append(float(goal[a]))
@@ -78,7 +83,8 @@ class TickHistory:
 
     def reversal(self, t_ns: int, approach: tuple[int, int]) -> np.ndarray:
         """(pan, tilt): per axis how far [ticks] the reading went back against ``approach`` after its
-        extreme in that direction, up to ``t_ns`` (0 where the approach is unknown).
+        extreme in that direction, from ``since_ns`` (the axis's own approach, as :meth:`extreme`)
+        up to ``t_ns`` (0 where the approach is unknown).
 
         Hunting at rest backs off a tick or two; a larger reversal (the move re-sent a goal the
         servo had overshot, and its new static error lies on the other side) may have carried a
@@ -88,7 +94,7 @@ class TickHistory:
         for a in range(2):
             if approach[a] == 0:
                 continue
-            col = self.ticks[:k, a] * approach[a]  # the approach direction as +
+            col = self.ticks[self._first(a, k):k, a] * approach[a]  # the approach direction as +
             out[a] = float(np.max(np.maximum.accumulate(col) - col))
         return out
 

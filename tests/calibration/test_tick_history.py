@@ -93,3 +93,14 @@ def test_reversal_after_the_extreme_and_the_views_it_leaves_out():
     ok = dataclasses.replace(v, approach=(1, 1))  # the same readings approached from below: no reversal
     assert drop_reversed([v, ok], (True, False)) == [ok]
     assert drop_reversed([v, ok], (False, False)) == [v, ok]  # a preloaded axis's output follows the horn
+
+
+def test_reversal_counts_from_each_axis_own_approach():
+    """An axis that came back from a detour (pan: down to -100, then up to its stop) has not
+    reversed; only its reads since its own move began (``since_ns``) count, as for the extreme."""
+    t = np.arange(6, dtype=np.int64) * 5_000_000
+    ticks = [[0, 500], [-100, 502], [-60, 503], [-20, 503], [-3, 503], [-3, 503]]
+    h = TickHistory(t, ticks, since_ns=(int(t[1]), int(t[0])))
+    assert h.reversal(int(t[-1]), (1, 1)).tolist() == [0.0, 0.0]
+    assert TickHistory(t, ticks).reversal(int(t[-1]), (1, 1)).tolist() == [100.0, 0.0]  # from the first read
+    assert h.extreme(int(t[-1]), (1, 1)).tolist() == [-3.0, 503.0]
