@@ -64,8 +64,6 @@ class Capturer:
         self.margin_ns = int(exposure_margin_ms * 1e6)
         self.frame_timeout_s = frame_timeout_s
         self.approach_margin_deg = approach_margin_deg
-        #: frames a view may skip whose exposure fell between two different readings (view())
-        self.max_regrabs = 2
         self.progress = progress
         self.n_frames = 0
         self._last_goal: dict[int, int] = {}
@@ -220,31 +218,11 @@ class Capturer:
         ap = {g.pan_id: approach[0], g.tilt_id: approach[1]}
         _, t = self.move_from_side(goals, ap, tpd) if any(approach) else self.move(goals)
         f = self.grab(g.source, t, poll_ids=(g.pan_id, g.tilt_id))
-        for _ in range(self.max_regrabs):
-            if not self.reading_changed_at(g, f):
-                break
-            f = self.grab(g.source, int(f.t_exposure_ns), poll_ids=(g.pan_id, g.tilt_id))
         ticks = self.effective_ticks(g, f, approach)
         ids, corners = self.detect(f.image)
         if self.progress is not None:
             self.progress.update(1)
         return ticks, ids, corners, f
-
-    def reading_changed_at(self, g: GimbalIO, frame) -> bool:
-        """Whether an axis that follows its horn (not a known free one) read differently just
-        before and just after ``frame``'s exposure: a hunting step between two reads, at an
-        unknown instant, leaves the angle at the exposure a whole tick uncertain."""
-        ids = (g.pan_id, g.tilt_id)
-        t = int(frame.t_exposure_ns) - int(self.stamp_offset_ns.get(getattr(g.source, "name", ""), 0))
-        h = self.history(*ids)
-        if len(h.t_ns) == 0 or h.t_ns[-1] <= t:
-            self._poll(ids)  # a read after the exposure
-            h = self.history(*ids)
-        i = int(np.searchsorted(h.t_ns, t, side="right"))
-        if i == 0 or i >= len(h.t_ns):
-            return False
-        follows = [not self.free.get(sid, False) for sid in ids]
-        return bool(np.any((h.ticks[i - 1] != h.ticks[i]) & np.array(follows)))
 
 
 # ---------------------------------------------------------------------- step 2 planning
