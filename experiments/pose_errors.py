@@ -52,21 +52,23 @@ def explained(y: np.ndarray, X: np.ndarray) -> float:
 
 def analyse(run_dir: str | Path, worst: int = 10) -> dict:
     from hardware.sim.truth import load_truth
-    from tracker.recording import read_recording, tip_track, transforms
+    from tracker.recording import read_recording, transforms
 
     run_dir = Path(run_dir)
     rec_path = run_dir / "rec.rrd"
     if not rec_path.is_file():
         raise FileNotFoundError(f"{rec_path}: no recording (run track with --record {rec_path} --save-truth {run_dir})")
     truth, _ = load_truth(run_dir)
-    _, tip_frame, tip = tip_track(rec_path)
-    tip_true = read_recording(rec_path, contents="/world/tip_truth")["world/tip_truth"]
-    true_by_frame = dict(zip(tip_true.frame.tolist(), tip_true.values("positions").reshape(-1, 3), strict=True))
-    keep = np.array([f in true_by_frame for f in tip_frame.tolist()], bool)
-    frames = tip_frame[keep]
-    d_tip = tip[keep] - np.array([true_by_frame[f] for f in frames.tolist()])
     cams = sorted({str(c) for c in truth["camera"]})
-    rec = read_recording(rec_path, contents=[f"/world/{c}" for c in cams])
+    rec = read_recording(rec_path, contents=["/world/tip", "/world/tip_truth"] + [f"/world/{c}" for c in cams])
+
+    def positions_by_frame(name):
+        es = rec[name]
+        return dict(zip(es.frame.tolist(), es.values("positions").reshape(-1, 3).astype(float), strict=True))
+
+    tip, true_by_frame = positions_by_frame("world/tip"), positions_by_frame("world/tip_truth")
+    frames = np.array(sorted(f for f in tip if f in true_by_frame), np.int64)
+    d_tip = np.array([tip[f] - true_by_frame[f] for f in frames.tolist()])
     out: dict = {"run": str(run_dir), "pairs": int(len(frames)), "cameras": {}}
     rot_cols = []
     for c in cams:

@@ -14,6 +14,23 @@ from vision.gimbal import AxisModel, GimbalModel
 from vision.transforms import exp_so3, make_T
 
 
+class ManualClock:
+    """A timebase (``monotonic``, ``monotonic_ns``, ``sleep``) that moves only when slept on, for
+    the capture's waits without real time."""
+
+    def __init__(self, t0_s: float = 0.0):
+        self.t = float(t0_s)
+
+    def monotonic(self):
+        return self.t
+
+    def monotonic_ns(self):
+        return int(round(self.t * 1e9))
+
+    def sleep(self, s):
+        self.t += s
+
+
 def camera(f_px: float = 2727.0, dist=(-0.08, 0.06, 3e-4, -2e-4, 0.0)) -> CameraModel:
     K = np.array([[f_px, 0, 812.0], [0, f_px * 1.0005, 619.0], [0, 0, 1]])
     return CameraModel(K, np.array(dist, float), (1626, 1236))

@@ -3,6 +3,7 @@ the search itself on synthetic views: test_wide_step2.py), and the capture's rea
 simulated time."""
 
 import numpy as np
+from calib_synth import ManualClock
 
 from calibration.axes import PatternView
 from calibration.balance import candidates, remap
@@ -29,20 +30,6 @@ def test_remap_puts_home_side_on_flank_0_and_the_far_side_on_2():
     assert [v.approach for v in remap(vs, 15.0, home_below=False)] == [(1, 2)] * 4 + [(1, 0)] * 4
 
 
-class _Clock:
-    def __init__(self):
-        self.t = 0.0
-
-    def monotonic(self):
-        return self.t
-
-    def monotonic_ns(self):
-        return int(round(self.t * 1e9))
-
-    def sleep(self, s):
-        self.t += s
-
-
 class _Bus:
     def __init__(self, clock):
         self.clock, self.read_at = clock, []
@@ -55,7 +42,7 @@ class _Bus:
 
 
 def test_a_read_on_simulated_time_holds_its_positions_at_its_middle():
-    clk = _Clock()
+    clk = ManualClock()
     bus = _Bus(clk)
     cap = Capturer(bus, timebase=clk, poll_cost_s=1e-3)
     cap._poll([1, 2])

@@ -7,24 +7,11 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from calib_synth import ManualClock
 
 from calibration.capture import Capturer
 
 HALF = 3.0  # half the dead band of the gear behind each horn [ticks]
-
-
-class _Clock:
-    def __init__(self):
-        self.t = 1.0
-
-    def monotonic(self):
-        return self.t
-
-    def monotonic_ns(self):
-        return int(round(self.t * 1e9))
-
-    def sleep(self, s):
-        self.t += s
 
 
 class _HoldingBus:
@@ -63,7 +50,7 @@ def test_free_axis_extreme_keeps_the_approach_of_a_goal_handed_again(approach):
     # the goal again after the detour of the other axis
     settles = [-approach * s for s in (2, 0, 3, 1, 2, 3, 0, 2)] * 20
     bus = _HoldingBus({pan: 1000, tilt: 5000}, settles)
-    cap = Capturer(bus, timebase=_Clock(), poll_cost_s=1e-3, approach_margin_deg=1.0)
+    cap = Capturer(bus, timebase=ManualClock(1.0), poll_cost_s=1e-3, approach_margin_deg=1.0)
     tpd = {pan: 30.0, tilt: 30.0}
     cap.move({pan: 1000 - approach * 200, tilt: 5000})
     errs = []
@@ -79,7 +66,7 @@ def test_free_axis_extreme_keeps_the_approach_of_a_goal_handed_again(approach):
 
 def test_history_of_a_view_still_starts_where_every_goal_changed():
     bus = _HoldingBus({1: 0, 2: 0}, [0] * 50)
-    cap = Capturer(bus, timebase=_Clock(), poll_cost_s=1e-3)
+    cap = Capturer(bus, timebase=ManualClock(1.0), poll_cost_s=1e-3)
     cap.move({1: 100, 2: 40})
     cap.move({1: 100, 2: 80})  # the pan's reads of its approach stay, the tilt's start here
     h = cap.history(1, 2)
